@@ -1,0 +1,5 @@
+"""``python -m dipctl`` runs the command line."""
+
+from dipctl.cli import main
+
+main()
