@@ -1,0 +1,401 @@
+"""Nonlinear model of the double inverted pendulum on a cart (DIPC).
+
+The model is derived by Lagrange's equations (see ``docs/model.md``) and written in the
+mass-matrix form of the reference study,
+
+.. math::
+
+    D_1(q)\\,\\ddot q + D_2(q, \\dot q)\\,\\dot q + D_3(q) = H u,
+    \\qquad q = [\\varphi, \\theta_1, \\theta_2]^T, \\quad H = [1, 0, 0]^T,
+
+with state ``x = [cart (m), theta1 (rad), theta2 (rad), cart_velocity (m/s), theta1_rate (rad/s),
+theta2_rate (rad/s)]``. Both angles are absolute (measured from the upward vertical, positive
+in the direction that moves the link's top towards positive cart position) and the input ``u`` is
+the horizontal force on the cart in N.
+
+The links are uniform rods: centre of mass at ``L/2`` and inertia ``m L^2 / 12`` about the centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+__all__ = [
+    "STATE_NAMES",
+    "PlantParameters",
+    "mass_matrix",
+    "velocity_matrix",
+    "gravity_vector",
+    "dynamics",
+    "energy",
+    "linearize",
+    "discretize",
+    "rk4_step",
+]
+
+STATE_NAMES = ("cart", "theta1", "theta2", "cart_velocity", "theta1_rate", "theta2_rate")
+
+_DAMPING_MODELS = ("absolute", "relative")
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Physical parameters of the cart and the two links (Table 1 of the study).
+
+    Parameters
+    ----------
+    cart_mass : float
+        Cart mass ``m`` in kg.
+    link1_mass, link2_mass : float
+        Masses ``m1`` (lower link) and ``m2`` (upper link) in kg.
+    link1_length, link2_length : float
+        Lengths ``L1`` and ``L2`` in m. Centres of mass are at ``L/2``.
+    cart_friction : float
+        Viscous cart friction ``v1`` in N s/m: generalised force ``-v1 * cart_velocity``.
+    link1_damping, link2_damping : float
+        Damping constants ``v2``, ``v3`` in N m s/rad. With ``damping="absolute"`` the
+        generalised forces are ``-v2 * theta1_rate`` and ``-v3 * theta2_rate`` (the study's
+        model, confirmed by its eq. 18). With ``damping="relative"`` they act on the joint rates:
+        ``-v2 * theta1_rate`` at the cart pivot and ``-v3 * (theta2_rate - theta1_rate)`` at the
+        joint between the links.
+    gravity : float
+        Gravitational acceleration ``g`` in m/s^2.
+    damping : str
+        ``"absolute"`` or ``"relative"``, see above.
+    """
+
+    cart_mass: float = 0.4
+    link1_mass: float = 0.2
+    link2_mass: float = 0.2
+    link1_length: float = 0.5
+    link2_length: float = 0.5
+    cart_friction: float = 0.003
+    link1_damping: float = 0.002
+    link2_damping: float = 0.002
+    gravity: float = 9.81
+    damping: str = "absolute"
+
+    def __post_init__(self) -> None:
+        positive = ("cart_mass", "link1_mass", "link2_mass", "link1_length", "link2_length")
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("cart_friction", "link1_damping", "link2_damping", "gravity"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
+        if self.damping not in _DAMPING_MODELS:
+            raise ValueError(f"damping must be one of {_DAMPING_MODELS}, got {self.damping!r}")
+
+
+def _alphas(p: PlantParameters) -> tuple[float, ...]:
+    """The study's constants alpha1..alpha8 (its definitions, with alpha2 without "+J1")."""
+    m, m1, m2 = p.cart_mass, p.link1_mass, p.link2_mass
+    big_l1, big_l2 = p.link1_length, p.link2_length
+    l1, l2 = big_l1 / 2.0, big_l2 / 2.0
+    j1, j2 = m1 * big_l1**2 / 12.0, m2 * big_l2**2 / 12.0
+    a1 = m + m1 + m2
+    a2 = m1 * l1 + m2 * big_l1
+    a3 = m2 * l2
+    a4 = m1 * l1**2 + m2 * big_l1**2 + j1
+    a5 = m2 * big_l1 * l2
+    a6 = m2 * l2**2 + j2
+    a7 = (m1 * l1 + m2 * big_l1) * p.gravity
+    a8 = m2 * l2 * p.gravity
+    return a1, a2, a3, a4, a5, a6, a7, a8
+
+
+def _damping_matrix(p: PlantParameters) -> np.ndarray:
+    """Constant matrix ``Dv`` (3, 3) with generalised damping forces ``Q = -Dv qdot``.
+
+    It is the Hessian of the Rayleigh dissipation function ``R = 1/2 qdot^T Dv qdot``.
+    """
+    v1, v2, v3 = p.cart_friction, p.link1_damping, p.link2_damping
+    if p.damping == "absolute":
+        return np.diag([v1, v2, v3])
+    # R = 1/2 v1 phidot^2 + 1/2 v2 th1dot^2 + 1/2 v3 (th2dot - th1dot)^2.
+    return np.array([[v1, 0.0, 0.0], [0.0, v2 + v3, -v3], [0.0, -v3, v3]])
+
+
+def mass_matrix(q: np.ndarray, p: PlantParameters) -> np.ndarray:
+    """Mass matrix ``D1(q)``.
+
+    Parameters
+    ----------
+    q : array_like, shape (..., 3)
+        Generalised coordinates ``[cart (m), theta1 (rad), theta2 (rad)]``.
+    p : PlantParameters
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        Symmetric positive definite ``D1(q)``; entries in kg, kg m and kg m^2.
+    """
+    q = np.asarray(q, dtype=float)
+    a1, a2, a3, a4, a5, a6, _, _ = _alphas(p)
+    th1, th2 = q[..., 1], q[..., 2]
+    d1 = np.empty(q.shape[:-1] + (3, 3))
+    d1[..., 0, 0] = a1
+    d1[..., 0, 1] = d1[..., 1, 0] = a2 * np.cos(th1)
+    d1[..., 0, 2] = d1[..., 2, 0] = a3 * np.cos(th2)
+    d1[..., 1, 1] = a4
+    d1[..., 1, 2] = d1[..., 2, 1] = a5 * np.cos(th1 - th2)
+    d1[..., 2, 2] = a6
+    return d1
+
+
+def velocity_matrix(q: np.ndarray, qdot: np.ndarray, p: PlantParameters) -> np.ndarray:
+    """Matrix ``D2(q, qdot)`` of centrifugal terms plus damping.
+
+    Parameters
+    ----------
+    q, qdot : array_like, shape (..., 3)
+        Coordinates ``[m, rad, rad]`` and their rates ``[m/s, rad/s, rad/s]``.
+    p : PlantParameters
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        ``D2`` such that ``D2 @ qdot`` is the velocity-dependent generalised force (N, N m, N m)
+        on the left-hand side of the equations of motion.
+    """
+    q = np.asarray(q, dtype=float)
+    qdot = np.asarray(qdot, dtype=float)
+    _, a2, a3, _, a5, _, _, _ = _alphas(p)
+    th1, th2 = q[..., 1], q[..., 2]
+    w1, w2 = qdot[..., 1], qdot[..., 2]
+    d2 = np.zeros(np.broadcast_shapes(q.shape, qdot.shape)[:-1] + (3, 3))
+    d2[..., 0, 1] = -a2 * np.sin(th1) * w1
+    d2[..., 0, 2] = -a3 * np.sin(th2) * w2
+    d2[..., 1, 2] = a5 * np.sin(th1 - th2) * w2
+    d2[..., 2, 1] = -a5 * np.sin(th1 - th2) * w1
+    return d2 + _damping_matrix(p)
+
+
+def gravity_vector(q: np.ndarray, p: PlantParameters) -> np.ndarray:
+    """Gravity term ``D3(q) = dV/dq``.
+
+    Parameters
+    ----------
+    q : array_like, shape (..., 3)
+        Coordinates ``[m, rad, rad]``.
+    p : PlantParameters
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        ``[0, -alpha7 sin(theta1), -alpha8 sin(theta2)]`` in N, N m, N m.
+    """
+    q = np.asarray(q, dtype=float)
+    a7, a8 = _alphas(p)[6:]
+    d3 = np.zeros(q.shape)
+    d3[..., 1] = -a7 * np.sin(q[..., 1])
+    d3[..., 2] = -a8 * np.sin(q[..., 2])
+    return d3
+
+
+def _force_column(u: np.ndarray | float, batch_shape: tuple[int, ...]) -> np.ndarray:
+    """Bring ``u`` to shape ``batch_shape`` (one force per state), refusing mismatches."""
+    u = np.asarray(u, dtype=float)
+    if u.ndim >= 1 and u.shape[-1] == 1 and u.shape[:-1] == batch_shape:
+        u = u[..., 0]  # (n, 1) -> (n,) and (1,) -> ()
+    if u.shape not in ((), batch_shape):
+        raise ValueError(f"u has shape {u.shape}; expected a scalar, {batch_shape} or (..., 1)")
+    return np.broadcast_to(u, batch_shape)
+
+
+def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters) -> np.ndarray:
+    """Right-hand side ``xdot = f(x, u)`` of the nonlinear model.
+
+    Parameters
+    ----------
+    x : array_like, shape (6,) or (n, 6)
+        State(s) ``[m, rad, rad, m/s, rad/s, rad/s]``.
+    u : float or array_like, shape (1,), (n,) or (n, 1)
+        Horizontal force on the cart in N, one per state (a scalar is applied to all).
+    p : PlantParameters
+
+    Returns
+    -------
+    ndarray, same shape as ``x``
+        ``[qdot, qddot]`` with ``qddot = D1^-1 (H u - D2 qdot - D3)``.
+
+    Notes
+    -----
+    Vectorised over the leading axis. The symmetric 3x3 system ``D1 qddot = r`` is solved in
+    closed form (adjugate over determinant; ``det D1 > 0`` because ``D1`` is positive definite)
+    with elementwise array arithmetic: this is the same for one state or 10,000, and avoids the
+    per-call overhead of building ``D1``, ``D2`` and a batched ``np.linalg.solve``, which matters in
+    closed-loop simulation where ``dynamics`` is called four times per RK4 step.
+    ``velocity_matrix`` and ``gravity_vector`` give the same terms in the study's matrix form.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim not in (1, 2) or x.shape[-1] != 6:
+        raise ValueError(f"x must have shape (6,) or (n, 6), got {x.shape}")
+    force = _force_column(u, x.shape[:-1])
+    a1, a2, a3, a4, a5, a6, a7, a8 = _alphas(p)
+    v1, v2, v3 = p.cart_friction, p.link1_damping, p.link2_damping
+    th1, th2 = x[..., 1], x[..., 2]
+    v, w1, w2 = x[..., 3], x[..., 4], x[..., 5]
+    s1, c1 = np.sin(th1), np.cos(th1)
+    s2, c2 = np.sin(th2), np.cos(th2)
+    s12, c12 = np.sin(th1 - th2), np.cos(th1 - th2)
+
+    # Generalised damping forces Q = -dR/dqdot of the Rayleigh dissipation function R.
+    if p.damping == "absolute":
+        q1_damp = -v2 * w1
+        q2_damp = -v3 * w2
+    else:
+        q1_damp = -v2 * w1 + v3 * (w2 - w1)
+        q2_damp = -v3 * (w2 - w1)
+    # r = H u + Q - (centrifugal part of D2) qdot - D3.
+    r0 = force - v1 * v + a2 * s1 * w1**2 + a3 * s2 * w2**2
+    r1 = q1_damp - a5 * s12 * w2**2 + a7 * s1
+    r2 = q2_damp + a5 * s12 * w1**2 + a8 * s2
+
+    # D1 = [[a1, b, c], [b, a4, e], [c, e, a6]]: cofactors of the symmetric matrix.
+    b, c, e = a2 * c1, a3 * c2, a5 * c12
+    k00 = a4 * a6 - e * e
+    k01 = c * e - b * a6
+    k02 = b * e - c * a4
+    k11 = a1 * a6 - c * c
+    k12 = b * c - a1 * e
+    k22 = a1 * a4 - b * b
+    det = a1 * k00 + b * k01 + c * k02
+    acc0 = (k00 * r0 + k01 * r1 + k02 * r2) / det
+    acc1 = (k01 * r0 + k11 * r1 + k12 * r2) / det
+    acc2 = (k02 * r0 + k12 * r1 + k22 * r2) / det
+    return np.stack([v, w1, w2, acc0, acc1, acc2], axis=-1)
+
+
+def energy(x: np.ndarray, p: PlantParameters) -> np.ndarray | float:
+    """Total mechanical energy ``T + V`` in J.
+
+    Parameters
+    ----------
+    x : array_like, shape (6,) or (n, 6)
+        State(s) ``[m, rad, rad, m/s, rad/s, rad/s]``.
+    p : PlantParameters
+
+    Returns
+    -------
+    float or ndarray, shape (n,)
+        Kinetic energy ``1/2 qdot^T D1(q) qdot`` plus the potential energy
+        ``(m1 l1 + m2 L1) g cos(theta1) + m2 l2 g cos(theta2)`` (zero at the pivot height).
+    """
+    x = np.asarray(x, dtype=float)
+    q, qdot = x[..., :3], x[..., 3:]
+    a7, a8 = _alphas(p)[6:]
+    kinetic = 0.5 * np.einsum("...i,...ij,...j->...", qdot, mass_matrix(q, p), qdot)
+    potential = a7 * np.cos(q[..., 1]) + a8 * np.cos(q[..., 2])
+    total = kinetic + potential
+    return float(total) if total.ndim == 0 else total
+
+
+def linearize(p: PlantParameters) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic linearisation at the upright equilibrium ``x = 0, u = 0``.
+
+    Parameters
+    ----------
+    p : PlantParameters
+
+    Returns
+    -------
+    Ac : ndarray, shape (6, 6)
+        ``[[0, I], [-D1(0)^-1 dD3/dq(0), -D1(0)^-1 D2(0)]]`` in SI units (1/s, 1/s^2).
+    Bc : ndarray, shape (6, 1)
+        ``[0; +D1(0)^-1 H]`` in (m/s^2)/N and (rad/s^2)/N.
+
+    Notes
+    -----
+    The centrifugal part of ``D2`` is quadratic in the rates, so only the damping survives at
+    the equilibrium: ``D2(0) = Dv``.
+    """
+    a7, a8 = _alphas(p)[6:]
+    d1_inv = np.linalg.inv(mass_matrix(np.zeros(3), p))
+    dd3_dq = np.diag([0.0, -a7, -a8])
+    ac = np.zeros((6, 6))
+    ac[:3, 3:] = np.eye(3)
+    ac[3:, :3] = -d1_inv @ dd3_dq
+    ac[3:, 3:] = -d1_inv @ _damping_matrix(p)
+    bc = np.zeros((6, 1))
+    bc[3:, 0] = d1_inv[:, 0]  # D1(0)^-1 H with H = [1, 0, 0]^T
+    return ac, bc
+
+
+def discretize(ac: np.ndarray, bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation.
+
+    Parameters
+    ----------
+    ac : array_like, shape (nx, nx)
+        Continuous state matrix.
+    bc : array_like, shape (nx, nu)
+        Continuous input matrix.
+    ts : float
+        Sampling period in s.
+
+    Returns
+    -------
+    A : ndarray, shape (nx, nx)
+        ``expm(Ac Ts)``.
+    B : ndarray, shape (nx, nu)
+        ``int_0^Ts expm(Ac s) ds Bc``.
+
+    Notes
+    -----
+    Both come from one exponential of the augmented matrix
+    ``expm([[Ac, Bc], [0, 0]] Ts) = [[A, B], [0, I]]``, which needs no inverse of ``Ac``.
+    """
+    ac = np.asarray(ac, dtype=float)
+    bc = np.asarray(bc, dtype=float)
+    if not ts > 0.0:
+        raise ValueError(f"Ts must be positive, got {ts!r}")
+    nx, nu = bc.shape
+    augmented = np.zeros((nx + nu, nx + nu))
+    augmented[:nx, :nx] = ac
+    augmented[:nx, nx:] = bc
+    phi = scipy.linalg.expm(augmented * ts)
+    return phi[:nx, :nx], phi[:nx, nx:]
+
+
+def rk4_step(
+    x: np.ndarray,
+    u: np.ndarray | float,
+    dt: float,
+    p: PlantParameters,
+    substeps: int = 1,
+) -> np.ndarray:
+    """Advance the nonlinear model by ``dt`` with ``u`` held constant (zero-order hold).
+
+    Parameters
+    ----------
+    x : array_like, shape (6,) or (n, 6)
+        State(s) at the start of the interval.
+    u : float or array_like, shape (1,), (n,) or (n, 1)
+        Cart force in N, constant over the interval.
+    dt : float
+        Interval length in s.
+    p : PlantParameters
+    substeps : int
+        Number of equal classical RK4 steps of length ``dt / substeps``.
+
+    Returns
+    -------
+    ndarray, same shape as ``x``
+        State(s) at the end of the interval.
+    """
+    if substeps < 1:
+        raise ValueError(f"substeps must be >= 1, got {substeps!r}")
+    x = np.array(x, dtype=float)
+    force = _force_column(u, x.shape[:-1])
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = dynamics(x, force, p)
+        k2 = dynamics(x + 0.5 * h * k1, force, p)
+        k3 = dynamics(x + 0.5 * h * k2, force, p)
+        k4 = dynamics(x + h * k3, force, p)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
