@@ -1,0 +1,1141 @@
+"""Scenario files: load, validate and query one study of the double inverted pendulum.
+
+A scenario is a YAML file (the format is documented in ``docs/scenario-format.md``) that fixes
+the plant, the weights, the MPC formulation, the state box of the explicit partition, the closed
+loop simulation and the controllers to compare. It is read into a frozen :class:`Scenario`
+(pydantic) whose fields hold what the file says (angles possibly in degrees, where the key says
+``_deg``) and whose methods return SI/radian numpy arrays for the numerical code::
+
+    sc = load_scenario("paper-case1")        # a file, or a packaged scenario name, or None
+    Q, R = sc.weight_matrices()              # (6, 6), (1, 1)
+    x0 = sc.initial_state()                  # (6,) SI / rad
+
+Every invalid input raises :class:`ScenarioError` listing all problems at once, one line each,
+``FILE:LINE: field.path: reason``. The YAML is composed into a node tree first, so every key
+keeps its line, duplicate keys are detected (plain PyYAML silently keeps the last one) and
+``1e-3`` reads as a float (plain PyYAML reads it as a string).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal
+
+import numpy as np
+import yaml
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    Strict,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from dipctl.errors import InputError
+from dipctl.plant import STATE_NAMES, PlantParameters
+
+__all__ = [
+    "DEFAULT_SCENARIO",
+    "STATE_NAMES",
+    "DEGREE_KEYS",
+    "DEFAULT_BOX",
+    "ScenarioError",
+    "YamlDocument",
+    "format_problem",
+    "format_path",
+    "read_yaml",
+    "packaged_scenario_dir",
+    "packaged_scenarios",
+    "resolve_scenario_path",
+    "load_scenario",
+    "parse_scenario",
+    "scenario_json_schema",
+    "Scenario",
+    "Plant",
+    "Bryson",
+    "Weights",
+    "MPC",
+    "Box",
+    "Regions",
+    "Disturbance",
+    "Simulation",
+    "StateValues",
+]
+
+DEFAULT_SCENARIO = "paper-case1"
+
+#: The keys that give an angle component in degrees (or deg/s), and the radian key they replace.
+DEGREE_KEYS = {
+    "theta1_deg": "theta1",
+    "theta2_deg": "theta2",
+    "theta1_rate_deg": "theta1_rate",
+    "theta2_rate_deg": "theta2_rate",
+}
+
+#: Half-widths of the default state box of the partition (m, rad, m/s, rad/s), component order.
+DEFAULT_BOX = {
+    "cart": 0.5,
+    "theta1": 0.5,
+    "theta2": 0.5,
+    "cart_velocity": 2.0,
+    "theta1_rate": 5.0,
+    "theta2_rate": 5.0,
+}
+
+_STATE_INDEX = {name: i for i, name in enumerate(STATE_NAMES)}
+_TOP = "(top level)"
+
+
+# --------------------------------------------------------------------------------------------
+# Problems and errors
+
+
+class ScenarioError(InputError):
+    """An invalid scenario: missing file, malformed YAML or invalid values.
+
+    Subclasses :class:`dipctl.errors.InputError` and therefore :class:`ValueError`.
+
+    Attributes
+    ----------
+    problems : list of str
+        One line per problem, ``FILE:LINE: field.path: reason``; ``str(err)`` joins them with
+        newlines. LINE is 1-based, or 0 when the problem has no line (a file that cannot be read).
+    """
+
+
+def format_path(path: tuple | str) -> str:
+    """Write a field path as the dotted form used in messages (``mpc.input_bounds.0``).
+
+    Parameters
+    ----------
+    path : tuple or str
+        Keys and list indices from the top of the document, or an already written path.
+
+    Returns
+    -------
+    str
+        The dotted path, or ``"(top level)"`` for the empty path.
+    """
+    if isinstance(path, str):
+        return path or _TOP
+    return ".".join(str(part) for part in path) or _TOP
+
+
+def format_problem(source: str | Path, line: int | None, path: tuple | str, reason: str) -> str:
+    """Format one problem as ``FILE:LINE: field.path: reason``.
+
+    Parameters
+    ----------
+    source : str or Path
+        The file (or other source name) the problem is in.
+    line : int or None
+        1-based line; ``None`` or 0 when the problem has no line.
+    path : tuple or str
+        Field path (see :func:`format_path`).
+    reason : str
+        What is wrong, and preferably what would be right.
+
+    Returns
+    -------
+    str
+    """
+    return f"{source}:{line or 0}: {format_path(path)}: {reason}"
+
+
+# --------------------------------------------------------------------------------------------
+# YAML with lines
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, also reading ``1e-3``, ``5E3`` and ``1.0e4`` as floats.
+
+    PyYAML implements YAML 1.1, whose float pattern needs a dot and a signed exponent, so
+    ``1e-3`` would otherwise be the string ``"1e-3"``.
+    """
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+@dataclass(frozen=True)
+class YamlDocument:
+    """A YAML document read with the line of every key and list item.
+
+    Attributes
+    ----------
+    source : str
+        Name of the file (used in messages).
+    data : object
+        The constructed document (``None`` for an empty one).
+    lines : dict
+        Path (tuple of keys and indices) -> 1-based line of that key or item; ``()`` is the line
+        where the document's top node starts. For a duplicate key, the line of the last
+        occurrence (the value that is kept).
+    problems : tuple of (int, str)
+        Problems found in the node tree (duplicate keys) as (line, formatted problem).
+    """
+
+    source: str
+    data: Any
+    lines: dict[tuple, int]
+    problems: tuple[tuple[int, str], ...] = ()
+
+    def line_of(self, path: tuple, exact: bool = False) -> int | None:
+        """The line of a field path.
+
+        Parameters
+        ----------
+        path : tuple
+            Keys and list indices from the top of the document.
+        exact : bool
+            If true, return ``None`` when the path itself is not in the document; otherwise fall
+            back to its nearest ancestor that is (for a missing key: its parent mapping).
+
+        Returns
+        -------
+        int or None
+        """
+        path = tuple(path)
+        if exact:
+            return self.lines.get(path)
+        while path not in self.lines and path:
+            path = path[:-1]
+        return self.lines.get(path)
+
+
+def _key_of(node: yaml.Node) -> Any:
+    """The Python value of a mapping key node, as the constructor will build it (scalars)."""
+    if not isinstance(node, yaml.ScalarNode):
+        return f"<{node.id} key>"
+    if node.tag == "tag:yaml.org,2002:int":
+        try:
+            return int(node.value.replace("_", ""), 0)
+        except ValueError:
+            return node.value
+    if node.tag == "tag:yaml.org,2002:bool":
+        return node.value.lower() in ("yes", "true", "on", "y")
+    if node.tag == "tag:yaml.org,2002:null":
+        return None
+    return node.value
+
+
+def _walk(node, path, lines, problems, source, seen) -> None:
+    """Record the line of every key and item below ``node``; report duplicate keys."""
+    if id(node) in seen:  # an alias: already walked (also guards against cycles)
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first_line: dict[Any, int] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = _key_of(key_node)
+            line = key_node.start_mark.line + 1
+            child = (*path, key)
+            if key in first_line:
+                reason = (
+                    f"duplicate key (first given on line {first_line[key]}); "
+                    "remove one of them (YAML would silently keep only the last)"
+                )
+                problems.append((line, format_problem(source, line, child, reason)))
+            else:
+                first_line[key] = line
+            lines[child] = line
+            _walk(value_node, child, lines, problems, source, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            child = (*path, index)
+            lines[child] = item.start_mark.line + 1
+            _walk(item, child, lines, problems, source, seen)
+
+
+def read_yaml(text: str, source: str = "<string>") -> YamlDocument:
+    """Read one YAML document, keeping the line of every key and detecting duplicate keys.
+
+    Parameters
+    ----------
+    text : str
+        The YAML text.
+    source : str
+        Name used in messages.
+
+    Returns
+    -------
+    YamlDocument
+        Duplicate keys are reported in ``problems`` (not raised), so that the caller can report
+        them together with its own problems.
+
+    Raises
+    ------
+    ScenarioError
+        If the text is not well-formed YAML (with the line of the error), or holds several
+        documents.
+    """
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        lines: dict[tuple, int] = {}
+        problems: list[tuple[int, str]] = []
+        if node is not None:
+            lines[()] = node.start_mark.line + 1
+            _walk(node, (), lines, problems, source, set())
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line = mark.line + 1 if mark is not None else 0
+        reason = exc.problem or str(exc)
+        if exc.context:
+            reason = f"{reason} ({exc.context})"
+        raise ScenarioError([format_problem(source, line, "yaml", reason)]) from None
+    except yaml.YAMLError as exc:
+        raise ScenarioError([format_problem(source, 0, "yaml", str(exc))]) from None
+    finally:
+        loader.dispose()
+    return YamlDocument(source=source, data=data, lines=lines, problems=tuple(problems))
+
+
+# --------------------------------------------------------------------------------------------
+# Value types and validation helpers
+
+Real = Annotated[float, Strict()]
+PositiveReal = Annotated[float, Strict(), Field(gt=0)]
+NonNegativeReal = Annotated[float, Strict(), Field(ge=0)]
+PositiveInt = Annotated[int, Strict(), Field(ge=1)]
+Text = Annotated[str, Strict()]
+Flag = Annotated[bool, Strict()]
+Interval = tuple[Real, Real]
+
+
+def _fail(problems: list[tuple[tuple, str]]) -> typing.NoReturn:
+    """Raise a validation error carrying one or more (sub-path, reason) problems.
+
+    The sub-paths are relative to where the validator runs; :func:`parse_scenario` appends them
+    to the error's location so that each problem points at its own key.
+    """
+    raise PydanticCustomError(
+        "dipctl",
+        "{reason}",
+        {"reason": "; ".join(reason for _, reason in problems), "problems": problems},
+    )
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_interval(value: tuple[float, float] | None) -> None:
+    if value is not None and not value[0] < value[1]:
+        _fail([((), f"lower {value[0]:g} must be < upper {value[1]:g}")])
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# --------------------------------------------------------------------------------------------
+# State mappings
+
+
+class StateValues(_Model):
+    """Values for some of the six state components (those not given are ``None``).
+
+    The angle components may be given in degrees (deg/s) with the ``_deg`` keys instead; giving
+    both ``theta1`` and ``theta1_deg`` is an error. :meth:`si` returns SI/radian values.
+    """
+
+    value_rule: ClassVar[str] = "finite"
+
+    cart: Real | None = Field(None, description="cart position (m)")
+    theta1: Real | None = Field(None, description="lower link angle from upright (rad)")
+    theta2: Real | None = Field(None, description="upper link angle from upright (rad)")
+    cart_velocity: Real | None = Field(None, description="cart velocity (m/s)")
+    theta1_rate: Real | None = Field(None, description="lower link angular rate (rad/s)")
+    theta2_rate: Real | None = Field(None, description="upper link angular rate (rad/s)")
+    theta1_deg: Real | None = Field(None, description="theta1 in degrees (instead of theta1)")
+    theta2_deg: Real | None = Field(None, description="theta2 in degrees (instead of theta2)")
+    theta1_rate_deg: Real | None = Field(
+        None, description="theta1_rate in deg/s (instead of theta1_rate)"
+    )
+    theta2_rate_deg: Real | None = Field(
+        None, description="theta2_rate in deg/s (instead of theta2_rate)"
+    )
+
+    @model_validator(mode="after")
+    def _check_values(self):
+        problems = []
+        for deg, rad in DEGREE_KEYS.items():
+            if getattr(self, deg) is not None and getattr(self, rad) is not None:
+                problems.append(((deg,), f"give {rad} (rad) or {deg} (degrees), not both"))
+        for key in type(self).model_fields:
+            value = getattr(self, key)
+            if value is None:
+                continue
+            if self.value_rule == "positive" and not value > 0:
+                problems.append(((key,), f"must be > 0 (got {value:g})"))
+            elif self.value_rule == "share":
+                if key in DEGREE_KEYS:
+                    rad = DEGREE_KEYS[key]
+                    problems.append(((key,), f"a share has no unit: write {rad}, not {key}"))
+                elif not value >= 0:
+                    problems.append(((key,), f"must be >= 0 (got {value:g})"))
+        if problems:
+            _fail(problems)
+        return self
+
+    def given(self) -> dict[str, float]:
+        """The components given, by the key used in the file."""
+        return {key: v for key in type(self).model_fields if (v := getattr(self, key)) is not None}
+
+    def si(self) -> dict[int, float]:
+        """The components given, as state index -> value in SI units and radians.
+
+        Returns
+        -------
+        dict of int to float
+            Index into ``x = [cart, theta1, theta2, cart_velocity, theta1_rate, theta2_rate]``.
+        """
+        values = {}
+        for key, value in self.given().items():
+            if key in DEGREE_KEYS:
+                values[_STATE_INDEX[DEGREE_KEYS[key]]] = math.radians(value)
+            else:
+                values[_STATE_INDEX[key]] = float(value)
+        return dict(sorted(values.items()))
+
+
+class PositiveStateValues(StateValues):
+    """State values that must all be > 0 (largest acceptable values for Bryson's rule)."""
+
+    value_rule: ClassVar[str] = "positive"
+
+
+class ShareValues(StateValues):
+    """Dimensionless shares (>= 0) per state component; ``_deg`` keys are not accepted."""
+
+    value_rule: ClassVar[str] = "share"
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+
+
+class Plant(_Model):
+    """Physical parameters of the cart and the two links (Table 1 of the study)."""
+
+    cart_mass: PositiveReal = Field(0.4, description="cart mass m (kg), > 0")
+    link1_mass: PositiveReal = Field(0.2, description="lower link mass m1 (kg), > 0")
+    link2_mass: PositiveReal = Field(0.2, description="upper link mass m2 (kg), > 0")
+    link1_length: PositiveReal = Field(0.5, description="lower link length L1 (m), > 0")
+    link2_length: PositiveReal = Field(0.5, description="upper link length L2 (m), > 0")
+    cart_friction: NonNegativeReal = Field(
+        0.003, description="viscous cart friction v1 (N s/m), >= 0"
+    )
+    link1_damping: NonNegativeReal = Field(
+        0.002, description="damping at the cart pivot v2 (N m s/rad), >= 0"
+    )
+    link2_damping: NonNegativeReal = Field(
+        0.002, description="damping at the joint between the links v3 (N m s/rad), >= 0"
+    )
+    gravity: PositiveReal = Field(9.81, description="gravitational acceleration g (m/s^2), > 0")
+    damping: Literal["absolute", "relative"] = Field(
+        "absolute",
+        description="link damping on absolute angle rates (the study) or on relative joint rates",
+    )
+
+
+_STUDY_STATE_MAX = PositiveStateValues(cart=0.5, theta1_deg=360.0, theta2_deg=360.0)
+_STUDY_STATE_SHARE = ShareValues(cart=0.25, theta1=0.375, theta2=0.375)
+
+
+class Bryson(_Model):
+    """Bryson's rule (study eq. 36-37): ``q_i = share_i / max_i^2``, ``r = share_u / u_max^2``."""
+
+    state_max: PositiveStateValues = Field(
+        _STUDY_STATE_MAX,
+        description="largest acceptable value of each weighted state component (m, rad or deg)",
+    )
+    state_share: ShareValues = Field(
+        _STUDY_STATE_SHARE,
+        description="beta_i^2 per component, >= 0; components not listed get 0",
+    )
+    input_max: PositiveReal = Field(12.0, description="largest acceptable input u_max (N), > 0")
+    input_share: PositiveReal = Field(1.0, description="gamma^2 of the input, > 0")
+
+    @model_validator(mode="after")
+    def _check_maxima(self):
+        maxima = self.state_max.si()
+        problems = []
+        for key, share in self.state_share.given().items():
+            if share > 0 and _STATE_INDEX[key] not in maxima:
+                problems.append(
+                    (("state_share", key), f"share > 0 needs a state_max for {key} (or its _deg)")
+                )
+        if problems:
+            _fail(problems)
+        return self
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """The weights of Bryson's rule.
+
+        Returns
+        -------
+        Q : ndarray, shape (6, 6)
+            ``diag(share_i / max_i^2)`` with the maxima in SI/radians (0 where no share).
+        R : ndarray, shape (1, 1)
+            ``input_share / input_max^2``.
+        """
+        maxima = self.state_max.si()
+        q = np.zeros(len(STATE_NAMES))
+        for index, share in self.state_share.si().items():
+            if share > 0:
+                q[index] = share / maxima[index] ** 2
+        r = self.input_share / self.input_max**2
+        return np.diag(q), np.array([[r]])
+
+
+def _matrix_input(value: Any) -> Any:
+    """Turn a flat list of 6 numbers into the diagonal matrix it stands for."""
+    if isinstance(value, list | tuple) and value and not any(
+        isinstance(e, list | tuple) for e in value
+    ):
+        n = len(STATE_NAMES)
+        if len(value) != n:
+            raise PydanticCustomError(
+                "dipctl_shape",
+                "a diagonal must have {n} entries, got {got}",
+                {"n": n, "got": len(value)},
+            )
+        return [[value[i] if i == j else 0.0 for j in range(n)] for i in range(n)]
+    return value
+
+
+def _scalar_input(value: Any) -> Any:
+    """Accept ``[[r]]`` for a 1x1 matrix."""
+    if isinstance(value, list | tuple):
+        if len(value) == 1 and isinstance(value[0], list | tuple) and len(value[0]) == 1:
+            return value[0][0]
+        raise PydanticCustomError(
+            "dipctl_shape", "must be a number or a 1x1 matrix [[r]] (there is one input)"
+        )
+    return value
+
+
+Matrix6 = Annotated[
+    tuple[tuple[Real, ...], ...],
+    BeforeValidator(_matrix_input, json_schema_input_type=list[list[float]] | list[float]),
+]
+Scalar1 = Annotated[
+    float,
+    Strict(),
+    Field(gt=0),
+    BeforeValidator(_scalar_input, json_schema_input_type=float | list[list[float]]),
+]
+
+
+class Weights(_Model):
+    """Stage weights: either ``bryson`` or both ``Q`` and ``R`` (default: the study's Bryson)."""
+
+    bryson: Bryson | None = Field(None, description="weights by Bryson's rule (the default)")
+    Q: Matrix6 | None = Field(
+        None, description="state weight: 6x6 symmetric PSD matrix, or its 6 diagonal entries"
+    )
+    R: Scalar1 | None = Field(None, description="input weight (1/N^2): a number or [[r]], > 0")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_bryson(cls, data: Any) -> Any:
+        if isinstance(data, dict) and not any(k in data for k in ("bryson", "Q", "R")):
+            return {**data, "bryson": {}}
+        return data
+
+    @field_validator("Q")
+    @classmethod
+    def _check_q(cls, value):
+        n = len(STATE_NAMES)
+        if len(value) != n or any(len(row) != n for row in value):
+            shape = f"{len(value)} rows of lengths {[len(row) for row in value]}"
+            reason = f"must be a {n}x{n} matrix or a list of {n} diagonal entries, got {shape}"
+            _fail([((), reason)])
+        q = np.array(value, dtype=float)
+        scale = max(1.0, float(np.abs(q).max()))
+        asym = np.abs(q - q.T)
+        if asym.max() > 1e-12 * scale:
+            i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
+            _fail([((), f"must be symmetric: Q[{i}][{j}] = {q[i, j]:g} but Q[{j}][{i}] = "
+                        f"{q[j, i]:g} (rows and columns counted from 0)")])
+        smallest = float(np.linalg.eigvalsh(q).min())
+        if smallest < -1e-12 * scale:
+            _fail([((), f"must be positive semidefinite: its smallest eigenvalue is {smallest:g}")])
+        return value
+
+    @model_validator(mode="after")
+    def _check_choice(self):
+        explicit = self.Q is not None or self.R is not None
+        if self.bryson is not None and explicit:
+            key = "Q" if self.Q is not None else "R"
+            _fail([((key,), "give either bryson or Q and R, not both")])
+        if explicit and (self.Q is None or self.R is None):
+            missing = "Q" if self.Q is None else "R"
+            _fail([((missing,), "Q and R must be given together")])
+        if not explicit and self.bryson is None:
+            reason = "must be a mapping (omit weights for the study's Bryson weights)"
+            _fail([(("bryson",), reason)])
+        return self
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """``Q`` (6, 6) and ``R`` (1, 1) as float arrays."""
+        if self.Q is not None:
+            return np.array(self.Q, dtype=float), np.array([[self.R]], dtype=float)
+        return self.bryson.matrices()
+
+
+class MPC(_Model):
+    """The MPC formulation (study section 5): horizons, tail convention and constraints."""
+
+    horizon: PositiveInt = Field(150, description="prediction horizon N (steps), >= 1")
+    control_horizon: PositiveInt = Field(
+        3, description="control horizon Nu (free moves), 1 <= Nu <= N"
+    )
+    tail: Literal["hold", "zero", "lqr"] = Field(
+        "hold", description="inputs after Nu: hold the last move, zero, or u = -K x"
+    )
+    input_bounds: Interval = Field(
+        (-12.0, 12.0), description="[lower, upper] bounds of the free moves (N), lower < upper"
+    )
+    tail_input_bounds: Flag = Field(False, description="also bound the tail inputs (tail lqr)")
+    cart_bounds: Interval | None = Field(
+        None, description="null or [lower, upper] bounds of the predicted cart position (m)"
+    )
+    cart_bound_steps: PositiveInt | None = Field(
+        None, description="null (all steps 1..N) or bound only the predicted steps 1..this"
+    )
+    cart_constraint: Literal["hard", "soft"] = Field(
+        "hard", description="hard, or soft with a penalised slack"
+    )
+    soft_penalty: PositiveReal = Field(
+        1.0e4, description="exact-penalty weight of the slack of a soft cart bound, > 0"
+    )
+
+    @field_validator("control_horizon")
+    @classmethod
+    def _check_control_horizon(cls, value: int, info: ValidationInfo) -> int:
+        horizon = info.data.get("horizon")
+        if horizon is not None and value > horizon:
+            _fail([((), f"must be <= horizon (N = {horizon}), got {value}")])
+        return value
+
+    @field_validator("input_bounds")
+    @classmethod
+    def _check_input_bounds(cls, value):
+        _check_interval(value)
+        return value
+
+    @field_validator("cart_bounds")
+    @classmethod
+    def _check_cart_bounds(cls, value):
+        _check_interval(value)
+        return value
+
+    @field_validator("cart_bound_steps")
+    @classmethod
+    def _check_steps(cls, value: int | None, info: ValidationInfo) -> int | None:
+        horizon = info.data.get("horizon")
+        if value is not None and horizon is not None and value > horizon:
+            _fail([((), f"must be <= horizon (N = {horizon}), got {value}")])
+        return value
+
+    @model_validator(mode="after")
+    def _check_cart_options(self):
+        if self.cart_bound_steps is not None and self.cart_bounds is None:
+            _fail([(("cart_bound_steps",), "is set but cart_bounds is null: give both or neither")])
+        return self
+
+
+def _box_input(value: Any) -> Any:
+    """Turn a single number ``b`` into the interval ``[-b, b]``."""
+    if value is None or isinstance(value, list | tuple):
+        return value
+    if not _is_number(value):
+        raise PydanticCustomError(
+            "dipctl_box", "must be a number b > 0 (meaning [-b, b]) or [lower, upper]"
+        )
+    if not math.isfinite(value):
+        raise PydanticCustomError("dipctl_box", "must be a finite number")
+    if not value > 0:
+        raise PydanticCustomError(
+            "dipctl_box", "a single number b means [-b, b] and must be > 0 (got {value})",
+            {"value": value},
+        )
+    return (-float(value), float(value))
+
+
+BoxInterval = Annotated[
+    Interval, BeforeValidator(_box_input, json_schema_input_type=float | list[float])
+]
+
+
+class Box(_Model):
+    """The state box of the explicit partition: per component ``b`` (= ``[-b, b]``) or a pair.
+
+    Components not given take :data:`DEFAULT_BOX`. Every interval must contain 0 (the upright
+    equilibrium) strictly inside.
+    """
+
+    cart: BoxInterval | None = Field(None, description="cart position (m); default 0.5")
+    theta1: BoxInterval | None = Field(None, description="theta1 (rad); default 0.5")
+    theta2: BoxInterval | None = Field(None, description="theta2 (rad); default 0.5")
+    cart_velocity: BoxInterval | None = Field(None, description="cart velocity (m/s); default 2")
+    theta1_rate: BoxInterval | None = Field(None, description="theta1 rate (rad/s); default 5")
+    theta2_rate: BoxInterval | None = Field(None, description="theta2 rate (rad/s); default 5")
+    theta1_deg: BoxInterval | None = Field(None, description="theta1 in degrees")
+    theta2_deg: BoxInterval | None = Field(None, description="theta2 in degrees")
+    theta1_rate_deg: BoxInterval | None = Field(None, description="theta1 rate in deg/s")
+    theta2_rate_deg: BoxInterval | None = Field(None, description="theta2 rate in deg/s")
+
+    @model_validator(mode="after")
+    def _check_box(self):
+        problems = []
+        for deg, rad in DEGREE_KEYS.items():
+            if getattr(self, deg) is not None and getattr(self, rad) is not None:
+                problems.append(((deg,), f"give {rad} (rad) or {deg} (degrees), not both"))
+        for key in type(self).model_fields:
+            interval = getattr(self, key)
+            if interval is None:
+                continue
+            lower, upper = interval
+            if not lower < upper:
+                problems.append(((key,), f"lower {lower:g} must be < upper {upper:g}"))
+            elif not lower < 0 < upper:
+                problems.append(
+                    ((key,), f"[{lower:g}, {upper:g}] must contain 0 (the equilibrium) inside")
+                )
+        if problems:
+            _fail(problems)
+        return self
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners of the box, SI/radians, shape (6,) each."""
+        lower = np.array([-DEFAULT_BOX[name] for name in STATE_NAMES])
+        upper = np.array([DEFAULT_BOX[name] for name in STATE_NAMES])
+        for key in type(self).model_fields:
+            interval = getattr(self, key)
+            if interval is None:
+                continue
+            if key in DEGREE_KEYS:
+                index = _STATE_INDEX[DEGREE_KEYS[key]]
+                interval = (math.radians(interval[0]), math.radians(interval[1]))
+            else:
+                index = _STATE_INDEX[key]
+            lower[index], upper[index] = interval
+        return lower, upper
+
+
+class Regions(_Model):
+    """How the explicit partition is computed and used."""
+
+    box: Box = Field(Box(), description="the state box over which the partition is computed")
+    tolerance: PositiveReal = Field(
+        1.0e-6,
+        description="Chebyshev radius (box scaled to [-1, 1]) below which a region is dropped",
+    )
+    max_regions: PositiveInt = Field(100000, description="stop the build beyond this many regions")
+    time_limit: PositiveReal = Field(600.0, description="stop the build after this long (s)")
+    outside: Literal["lqr", "mpc", "nearest", "soft"] = Field(
+        "lqr", description="fallback of the explicit law outside its partition"
+    )
+
+
+class Disturbance(_Model):
+    """At ``time``, set the listed state components to the given values (study case 4)."""
+
+    time: NonNegativeReal = Field(description="when (s), 0 <= time <= simulation.duration")
+    set: StateValues = Field(description="state components and the values they are set to")
+
+    @model_validator(mode="after")
+    def _check_not_empty(self):
+        if not self.set.given():
+            _fail([(("set",), "must give at least one state component")])
+        return self
+
+
+class Simulation(_Model):
+    """The closed loop on the nonlinear plant."""
+
+    duration: PositiveReal = Field(10.0, description="simulated time (s), >= sample_time")
+    substeps: PositiveInt = Field(1, description="RK4 sub-steps per sample, >= 1")
+    initial_state: StateValues = Field(
+        StateValues(), description="initial state; components not given are 0"
+    )
+    disturbances: tuple[Disturbance, ...] = Field((), description="state resets during the run")
+
+    @field_validator("disturbances")
+    @classmethod
+    def _check_times(cls, value, info: ValidationInfo):
+        duration = info.data.get("duration")
+        if duration is None:
+            return value
+        problems = [
+            ((i, "time"), f"must be <= simulation.duration ({duration:g} s), got {d.time:g}")
+            for i, d in enumerate(value)
+            if d.time > duration
+        ]
+        if problems:
+            _fail(problems)
+        return value
+
+
+ControllerName = Literal["lqr", "mpc", "empc"]
+
+
+class Scenario(_Model):
+    """One study: plant, weights, MPC, partition, simulation and controllers to compare.
+
+    Fields hold the values as written (``_deg`` keys in degrees); use the methods for SI/radian
+    arrays. Build it with :func:`load_scenario` or :func:`parse_scenario`, which also record the
+    source file and the line of every key (:meth:`line_of`).
+    """
+
+    name: Annotated[Text, Field(pattern=r"^[A-Za-z0-9_.-]+$")] = Field(
+        description="scenario name: letters, digits, '_', '.', '-'"
+    )
+    description: Text = Field("", description="free text")
+    plant: Plant = Field(Plant(), description="plant parameters (study Table 1)")
+    sample_time: PositiveReal = Field(0.005, description="sample time Ts (s), > 0")
+    weights: Weights = Field(Weights(), description="stage weights Q, R")
+    mpc: MPC = Field(MPC(), description="MPC formulation")
+    regions: Regions = Field(Regions(), description="explicit partition")
+    simulation: Simulation = Field(Simulation(), description="closed-loop simulation")
+    controllers: tuple[ControllerName, ...] = Field(
+        ("lqr", "mpc", "empc"), min_length=1, description="controllers to run, unique"
+    )
+
+    _source: str = PrivateAttr("<python>")
+    _lines: dict = PrivateAttr(default_factory=dict)
+
+    @field_validator("controllers")
+    @classmethod
+    def _check_unique(cls, value):
+        problems = [
+            ((i,), f"duplicate controller {name!r}")
+            for i, name in enumerate(value)
+            if name in value[:i]
+        ]
+        if problems:
+            _fail(problems)
+        return value
+
+    @model_validator(mode="after")
+    def _check_duration(self):
+        if self.simulation.duration < self.sample_time:
+            _fail([(("simulation", "duration"),
+                    f"must be >= sample_time ({self.sample_time:g} s), "
+                    f"got {self.simulation.duration:g}")])
+        return self
+
+    @property
+    def source(self) -> str:
+        """The file this scenario was read from (``"<python>"`` if built in code)."""
+        return self._source
+
+    def plant_parameters(self) -> PlantParameters:
+        """The plant parameters as the dataclass the dynamics use."""
+        return PlantParameters(**self.plant.model_dump())
+
+    def weight_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stage weights.
+
+        Returns
+        -------
+        Q : ndarray, shape (6, 6)
+        R : ndarray, shape (1, 1)
+        """
+        return self.weights.matrices()
+
+    def initial_state(self) -> np.ndarray:
+        """The initial state, shape (6,), SI/radians; components not given are 0."""
+        x0 = np.zeros(len(STATE_NAMES))
+        for index, value in self.simulation.initial_state.si().items():
+            x0[index] = value
+        return x0
+
+    def disturbance_events(self) -> list[tuple[float, dict[int, float]]]:
+        """The disturbances as ``(time, {state index: value})``, sorted by time (stable).
+
+        Values are SI/radians.
+        """
+        events = [(float(d.time), d.set.si()) for d in self.simulation.disturbances]
+        return sorted(events, key=lambda event: event[0])
+
+    def box_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners of the partition's state box, SI/radians, shape (6,) each."""
+        return self.regions.box.bounds()
+
+    def input_bounds(self) -> tuple[float, float]:
+        """``(lower, upper)`` input bounds in N."""
+        lower, upper = self.mpc.input_bounds
+        return float(lower), float(upper)
+
+    def line_of(self, path: tuple, exact: bool = False) -> int | None:
+        """The YAML line of a field path, for messages about this scenario.
+
+        Parameters
+        ----------
+        path : tuple
+            Keys and indices, e.g. ``("mpc", "cart_bounds")``.
+        exact : bool
+            If true, ``None`` unless the path itself is in the file; otherwise the line of its
+            nearest ancestor that is (the top of the file for a section left to its default).
+
+        Returns
+        -------
+        int or None
+            ``None`` for a scenario not read from YAML.
+        """
+        return YamlDocument(self._source, None, self._lines).line_of(path, exact)
+
+    def problem(self, path: tuple, reason: str) -> str:
+        """Format a problem about a field of this scenario as ``FILE:LINE: field.path: reason``."""
+        return format_problem(self._source, self.line_of(path), path, reason)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def packaged_scenario_dir() -> Path:
+    """The folder of the scenarios shipped with dipctl."""
+    return Path(__file__).resolve().parent / "scenarios"
+
+
+def packaged_scenarios() -> list[Path]:
+    """The packaged scenario files, sorted by name."""
+    return sorted(packaged_scenario_dir().glob("*.yaml"))
+
+
+def resolve_scenario_path(arg: str | Path | None) -> Path:
+    """Find a scenario file.
+
+    Parameters
+    ----------
+    arg : str, Path or None
+        ``None`` for the default packaged scenario (:data:`DEFAULT_SCENARIO`); an existing path;
+        or the name of a packaged scenario, with or without ``.yaml`` (``"paper-case2"``).
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ScenarioError
+        If ``arg`` is neither an existing path nor a packaged name.
+    """
+    if arg is None:
+        return packaged_scenario_dir() / f"{DEFAULT_SCENARIO}.yaml"
+    path = Path(arg)
+    if path.exists():
+        return path
+    name = str(arg)
+    if "/" not in name and "\\" not in name:
+        packaged = packaged_scenario_dir() / (name if name.endswith(".yaml") else f"{name}.yaml")
+        if packaged.is_file():
+            return packaged
+    names = ", ".join(p.stem for p in packaged_scenarios()) or "none"
+    reason = f"not found: no such file, nor a packaged scenario (packaged: {names})"
+    raise ScenarioError([format_problem(name, 0, "file", reason)])
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Read and validate a scenario file.
+
+    Parameters
+    ----------
+    path : str, Path or None
+        See :func:`resolve_scenario_path`.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        With every problem found, one line each.
+    """
+    file = resolve_scenario_path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        reason = f"cannot read: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        raise ScenarioError([format_problem(file, 0, "file", reason)]) from None
+    except OSError as exc:
+        reason = f"cannot read: {exc.strerror or exc}"
+        raise ScenarioError([format_problem(file, 0, "file", reason)]) from None
+    return parse_scenario(text, source=str(file))
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Validate a scenario given as YAML text.
+
+    Parameters
+    ----------
+    text : str
+        The YAML text.
+    source : str
+        Name of the file, used in messages and kept as :attr:`Scenario.source`.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        With every problem found, one line each, sorted by line.
+    """
+    doc = read_yaml(text, source)
+    if doc.data is None:
+        reason = "the file is empty: a scenario needs at least `name`"
+        raise ScenarioError([format_problem(source, 1, (), reason)])
+    if not isinstance(doc.data, dict):
+        reason = f"must be a mapping of keys (name, plant, ...), got {_describe(doc.data)}"
+        raise ScenarioError([format_problem(source, doc.line_of(()), (), reason)])
+    problems = list(doc.problems)
+    try:
+        scenario = Scenario.model_validate(doc.data)
+    except ValidationError as exc:
+        problems += _validation_problems(exc, doc)
+        scenario = None
+    if problems:
+        problems.sort(key=lambda item: item[0])
+        raise ScenarioError([text for _, text in problems])
+    scenario._source = source
+    scenario._lines = dict(doc.lines)
+    return scenario
+
+
+def scenario_json_schema() -> dict:
+    """The JSON Schema of scenario files (as input: numbers or pairs where both are accepted)."""
+    return Scenario.model_json_schema(mode="validation")
+
+
+# --------------------------------------------------------------------------------------------
+# Pydantic errors -> problems
+
+
+def _describe(value: Any) -> str:
+    """How a YAML value is named in a message."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    if isinstance(value, float) and not math.isfinite(value):
+        return ".nan" if math.isnan(value) else (".inf" if value > 0 else "-.inf")
+    if _is_number(value):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return f"a list of {len(value)} items"
+    if isinstance(value, dict):
+        return "a mapping"
+    return type(value).__name__
+
+
+def _looks_like_number(value: Any) -> bool:
+    if not isinstance(value, str):
+        return False
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _unwrap(annotation: Any) -> Any:
+    """Strip ``Annotated`` and ``X | None`` from an annotation."""
+    while True:
+        origin = typing.get_origin(annotation)
+        if origin is Annotated:
+            annotation = typing.get_args(annotation)[0]
+        elif origin in (typing.Union, types.UnionType):
+            args = [a for a in typing.get_args(annotation) if a is not type(None)]
+            if len(args) != 1:
+                return annotation
+            annotation = args[0]
+        else:
+            return annotation
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    """The keys accepted by the mapping at ``loc`` (empty if unknown)."""
+    annotation: Any = Scenario
+    for part in loc:
+        annotation = _unwrap(annotation)
+        if isinstance(part, int):
+            args = typing.get_args(annotation)
+            annotation = args[0] if args else None
+        elif isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            field = annotation.model_fields.get(part)
+            annotation = field.annotation if field else None
+        else:
+            return []
+    annotation = _unwrap(annotation)
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return list(annotation.model_fields)
+    return []
+
+
+def _reason(error: dict) -> str:
+    """A readable reason for one pydantic error."""
+    kind, value, loc = error["type"], error.get("input"), tuple(error["loc"])
+    if kind == "extra_forbidden":
+        allowed = _allowed_keys(loc[:-1])
+        return "unknown key" + (f"; allowed keys: {', '.join(allowed)}" if allowed else "")
+    if kind == "missing":
+        return "required key is missing"
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return f"must be a mapping (key: value), got {_describe(value)}"
+    if kind == "string_pattern_mismatch" and loc == ("name",):
+        return f"must use only letters, digits, '_', '.' and '-', got {_describe(value)}"
+    if kind == "finite_number":
+        return f"must be a finite number, got {_describe(value)}"
+    message = error["msg"]
+    if message.startswith("Input should be "):
+        message = "must be " + message[len("Input should be "):]
+    if kind.startswith("dipctl"):
+        return message
+    message = f"{message}, got {_describe(value)}"
+    if _looks_like_number(value):
+        message += " (write numbers without quotes)"
+    return message
+
+
+def _validation_problems(exc: ValidationError, doc: YamlDocument) -> list[tuple[int, str]]:
+    """Turn a pydantic ValidationError into (line, ``FILE:LINE: field.path: reason``) items."""
+    problems = []
+    for error in exc.errors(include_url=False):
+        loc = tuple(error["loc"])
+        if error["type"] == "dipctl":
+            items = [((*loc, *sub), reason) for sub, reason in error["ctx"]["problems"]]
+        else:
+            items = [(loc, _reason(error))]
+        for path, reason in items:
+            line = doc.line_of(path) or 0
+            problems.append((line, format_problem(doc.source, line, path, reason)))
+    return problems
