@@ -325,16 +325,16 @@ def linearize(p: PlantParameters) -> tuple[np.ndarray, np.ndarray]:
     return ac, bc
 
 
-def discretize(ac: np.ndarray, bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+def discretize(Ac: np.ndarray, Bc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order-hold discretisation.
 
     Parameters
     ----------
-    ac : array_like, shape (nx, nx)
+    Ac : array_like, shape (nx, nx)
         Continuous state matrix.
-    bc : array_like, shape (nx, nu)
+    Bc : array_like, shape (nx, nu)
         Continuous input matrix.
-    ts : float
+    Ts : float
         Sampling period in s.
 
     Returns
@@ -349,15 +349,16 @@ def discretize(ac: np.ndarray, bc: np.ndarray, ts: float) -> tuple[np.ndarray, n
     Both come from one exponential of the augmented matrix
     ``expm([[Ac, Bc], [0, 0]] Ts) = [[A, B], [0, I]]``, which needs no inverse of ``Ac``.
     """
-    ac = np.asarray(ac, dtype=float)
-    bc = np.asarray(bc, dtype=float)
-    if not ts > 0.0:
-        raise ValueError(f"Ts must be positive, got {ts!r}")
+    # Names follow the control literature (Ac, Bc, Ts), as in the rest of the API.
+    ac = np.asarray(Ac, dtype=float)
+    bc = np.asarray(Bc, dtype=float)
+    if not Ts > 0.0:
+        raise ValueError(f"Ts must be positive, got {Ts!r}")
     nx, nu = bc.shape
     augmented = np.zeros((nx + nu, nx + nu))
     augmented[:nx, :nx] = ac
     augmented[:nx, nx:] = bc
-    phi = scipy.linalg.expm(augmented * ts)
+    phi = scipy.linalg.expm(augmented * Ts)
     return phi[:nx, :nx], phi[:nx, nx:]
 
 
