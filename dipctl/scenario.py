@@ -299,7 +299,9 @@ def read_yaml(text: str, source: str = "<string>") -> YamlDocument:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark is not None else 0
         reason = exc.problem or str(exc)
-        if exc.context:
+        if exc.context and reason.startswith("but "):
+            reason = f"{exc.context}, {reason}"
+        elif exc.context:
             reason = f"{reason} ({exc.context})"
         raise ScenarioError([format_problem(source, line, "yaml", reason)]) from None
     except yaml.YAMLError as exc:
@@ -566,6 +568,8 @@ class Weights(_Model):
     @field_validator("Q")
     @classmethod
     def _check_q(cls, value):
+        if value is None:
+            return value
         n = len(STATE_NAMES)
         if len(value) != n or any(len(row) != n for row in value):
             shape = f"{len(value)} rows of lengths {[len(row) for row in value]}"
@@ -1107,12 +1111,21 @@ def _reason(error: dict) -> str:
     if kind == "extra_forbidden":
         allowed = _allowed_keys(loc[:-1])
         return "unknown key" + (f"; allowed keys: {', '.join(allowed)}" if allowed else "")
+    if kind == "missing" and isinstance(loc[-1], int):
+        return "item missing: a pair [lower, upper] is expected"
     if kind == "missing":
         return "required key is missing"
     if kind in ("model_type", "model_attributes_type", "dict_type"):
         return f"must be a mapping (key: value), got {_describe(value)}"
     if kind == "string_pattern_mismatch" and loc == ("name",):
         return f"must use only letters, digits, '_', '.' and '-', got {_describe(value)}"
+    if kind in ("tuple_type", "list_type"):
+        return f"must be a list, got {_describe(value)}"
+    if kind in ("too_long", "too_short"):
+        ctx = error.get("ctx", {})
+        limit = ctx.get("max_length") if kind == "too_long" else ctx.get("min_length")
+        words = "at most" if kind == "too_long" else "at least"
+        return f"must have {words} {limit} item(s), got {_describe(value)}"
     if kind == "finite_number":
         return f"must be a finite number, got {_describe(value)}"
     message = error["msg"]
