@@ -702,3 +702,17 @@ def test_an_existing_file_wins_over_a_packaged_name(tmp_path, monkeypatch):
     (tmp_path / "paper-case2.yaml").write_text("name: local\n", encoding="utf-8")
     assert load_scenario("paper-case2.yaml").name == "local"
     assert load_scenario("paper-case2").name == "paper-case2"
+
+
+def test_examples_in_the_format_reference_are_valid():
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "scenario-format.md"
+    if not doc.is_file():
+        pytest.skip("docs/ is not next to the tests")
+    blocks = doc.read_text(encoding="utf-8").split("```yaml\n")[1:]
+    assert len(blocks) >= 2
+    for block in blocks:
+        parse_scenario(block.split("```")[0], source=str(doc))
+    case4 = parse_scenario(blocks[0].split("```")[0])
+    assert case4.model_dump() == load_scenario("paper-case4").model_dump()
