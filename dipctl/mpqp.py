@@ -1,0 +1,1151 @@
+r"""Multi-parametric quadratic programming: the explicit solution as a polyhedral partition.
+
+The problem is
+
+.. math::
+
+    z^*(\theta) = \arg\min_z \tfrac12 z^T H z + (F\theta + c)^T z
+    \quad \text{s.t.} \quad G z \le W + S\theta, \qquad \theta \in [\text{lower}, \text{upper}],
+
+with :math:`H \succ 0`. Its solution is continuous and piecewise affine over a partition of the
+feasible parameters into polyhedral *critical regions*, one per optimal active set.
+
+Algorithm (after Arnström and Axehill, 2024; our own implementation)
+--------------------------------------------------------------------
+1. **Normalise.** With :math:`H = LL^T` and :math:`v = L^Tz + L^{-1}(F\theta + c)` the problem
+   becomes the least-distance problem :math:`\min \tfrac12\|v\|^2` s.t. :math:`Mv \le d + E\theta`
+   (:math:`M = GL^{-T}`, :math:`d = W + GH^{-1}c`, :math:`E = S + GH^{-1}F`). The rows of
+   :math:`M` are scaled to unit norm and θ is scaled to the box [-1, 1]
+   (:math:`\tilde\theta = (\theta - \text{centre}) / \text{halfwidth}`). All geometry below is in
+   these coordinates, where the study's problem (cond(H) ≈ 5e9) is well conditioned. Rows of
+   :math:`M` that vanish are parameter-only constraints (kept in every region); duplicated rows
+   are dropped (their copies are reported active whenever the kept row is).
+2. **Start.** One QP (daqp) at the box centre gives the first active set; if the centre is
+   infeasible, the Chebyshev centre of the feasible set in (θ, v) space is used. If no parameter
+   in the box is feasible, the result has 0 regions (no error is raised).
+3. **Prune pairs.** For every constraint, and every pair, one small feasibility problem in (θ, v)
+   decides whether it can be active (together) anywhere in the box. Active sets with an
+   impossible pair are never generated.
+4. **Explore the graph of active sets** (bit masks in a visited set). For a candidate A:
+   if :math:`|A| > n_z` or the Cholesky factor of :math:`M_AM_A^T` has a diagonal below
+   ``_LICQ_TOL`` (LICQ fails), no region is computed but its subsets ``A \ {i}`` are queued: that
+   is how neighbours that differ by a swap (the normal case when :math:`|A| = n_z`) or across a
+   degenerate facet are reached. Otherwise the multipliers
+   :math:`\lambda_A(\tilde\theta) = -(M_AM_A^T)^{-1}(d_A + E_A\tilde\theta) \ge 0` and the
+   inactive slacks define the region; one least-distance problem (daqp) on the region shrunk by
+   ``tol`` decides whether it holds a ball of radius ``tol`` (then it is **kept**); if not, a
+   second one on the region itself decides whether it is non-empty but thin (a lower-dimensional
+   face of the partition: not stored, but explored, so that neighbours differing by several
+   constraints at once are reached through it). Kept and thin candidates queue their subsets and
+   their pair-compatible supersets; empty ones queue nothing.
+5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
+   contains, and restart the exploration from any active set not found yet (counted in
+   ``stats["repairs"]``; it is 0 on every problem we know of, and the check is cheap).
+6. **Clean up** the kept regions only: rows that hold on the whole box are dropped at once, the
+   rest go through daqp's minimal-representation routine; the Chebyshev ball is computed.
+
+All LPs and least-distance problems are solved by daqp (a dual active-set solver in C): a call
+costs 20-70 µs here against 4-5 ms for scipy's ``linprog(method="highs")``, and daqp is accurate
+on these problems when its primal tolerance is tightened (we use 1e-12 on unit-norm rows).
+BLAS is limited to one thread while building (threadpoolctl): on small matrices multi-threaded
+BLAS is much slower.
+
+Tolerance
+---------
+One number, ``tol``, in the scaled box (θ̃ in [-1, 1]): a region is kept when its Chebyshev radius
+in θ̃ is at least ``tol``, and a point θ is inside region i when ``min(b_i - A_i θ) ≥ -tol``
+(the stored rows are scaled so that the slack is the θ̃-distance to the facet).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+import scipy.linalg as sla
+from threadpoolctl import threadpool_limits
+
+from dipctl import regions as _regions
+
+__all__ = ["BuildLimitError", "Partition", "solve_mpqp"]
+
+#: Minimum diagonal of the Cholesky factor of M_A M_Aᵀ (unit rows) for A to satisfy LICQ.
+#: The study's problem has genuine values down to ~2e-3; exact dependence gives ~1e-8.
+_LICQ_TOL = 1e-7
+#: Rows of the normalised region description with a smaller norm are constants.
+_ZERO_ROW = 1e-11
+#: Constant rows of a region description within this of zero vanish identically (degenerate).
+_ZERO_CONST = 1e-10
+#: Relaxation used when asking "non-empty at all?" (lower-dimensional faces count as non-empty).
+_TOUCH = 1e-9
+#: daqp primal feasibility tolerance (rows have unit norm).
+_DAQP_PRIMAL_TOL = 1e-12
+_INF = 1e30
+#: Version of the engine (part of the cache key the lead computes).
+ENGINE_VERSION = "1"
+
+
+class BuildLimitError(RuntimeError):
+    """The region build exceeded ``max_regions`` or ``time_limit``."""
+
+
+# --------------------------------------------------------------------------------------------
+# Result
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Partition:
+    r"""Explicit solution of an mpQP: regions, affine laws, active sets.
+
+    Region ``i`` is ``{θ : A[o[i]:o[i+1]] θ ≤ b[o[i]:o[i+1]]}`` with ``o = offsets``, in original
+    θ units; its non-redundant rows only, the parameter box's faces included where they are
+    facets (so the rows alone describe the region ∩ box). Every row is scaled so that
+    ``b - A θ`` is the distance to the facet in the scaled box (θ̃ in [-1, 1]). In region i,
+    ``z*(θ) = law_F[i] @ θ + law_g[i]``.
+
+    Attributes
+    ----------
+    n_regions, nz, ntheta : int
+    lower, upper : ndarray, shape (ntheta,)
+        The parameter box.
+    tol : float
+        The one tolerance (scaled box units): kept regions have Chebyshev radius ≥ tol; a point
+        is inside a region when every scaled slack is ≥ -tol.
+    A : ndarray, shape (total_rows, ntheta)
+    b : ndarray, shape (total_rows,)
+    offsets : ndarray of int64, shape (n_regions + 1,)
+    law_F : ndarray, shape (n_regions, nz, ntheta)
+    law_g : ndarray, shape (n_regions, nz)
+    active : ndarray of bool, shape (n_regions, m)
+        Active set of each region over the original rows of G (a dropped duplicate row is
+        active whenever its kept copy is).
+    chebyshev_centre : ndarray, shape (n_regions, ntheta)
+        In original θ units.
+    chebyshev_radius : ndarray, shape (n_regions,)
+        In scaled units (θ̃ in [-1, 1]): the number compared with ``tol``.
+    stats : dict
+        ``lps`` (feasibility/least-distance/LP solves), ``qps``, ``candidates`` (active sets
+        examined), ``pruned_pairs``, ``licq_failures``, ``thin`` (non-empty candidates thinner
+        than tol), ``repairs``, ``build_seconds``, and a few more.
+    H, F, G, W, S, c : ndarray
+        The problem, as given (for re-solving and verification).
+    """
+
+    n_regions: int
+    nz: int
+    ntheta: int
+    lower: np.ndarray
+    upper: np.ndarray
+    tol: float
+    A: np.ndarray
+    b: np.ndarray
+    offsets: np.ndarray
+    law_F: np.ndarray
+    law_g: np.ndarray
+    active: np.ndarray
+    chebyshev_centre: np.ndarray
+    chebyshev_radius: np.ndarray
+    stats: dict
+    H: np.ndarray
+    F: np.ndarray
+    G: np.ndarray
+    W: np.ndarray
+    S: np.ndarray
+    c: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    # -- point location ------------------------------------------------------------------------
+    #: Use the search tree from this many regions on.
+    TREE_MIN_REGIONS = 64
+
+    def locate(self, theta):
+        """Index of the region containing θ (the lowest one on shared facets), -1 outside all.
+
+        Parameters
+        ----------
+        theta : array_like, shape (ntheta,) or (n, ntheta)
+
+        Returns
+        -------
+        int or ndarray of int64, shape (n,)
+        """
+        th = np.asarray(theta, dtype=float)
+        single = th.ndim == 1
+        th2 = np.atleast_2d(th)
+        if th2.shape[1] != self.ntheta:
+            raise ValueError(f"theta must have {self.ntheta} columns, got shape {th.shape}")
+        if self.n_regions >= self.TREE_MIN_REGIONS:
+            idx = self.search_tree().locate(self.A, self.b, self.offsets, th2, self.tol)
+        else:
+            idx = _regions.locate_all(self.A, self.b, self.offsets, th2, self.tol)
+        return int(idx[0]) if single else idx
+
+    def evaluate(self, theta):
+        """Optimiser z*(θ): shape (nz,) or (n, nz); NaN where θ is in no region."""
+        th = np.asarray(theta, dtype=float)
+        single = th.ndim == 1
+        th2 = np.atleast_2d(th)
+        idx = np.atleast_1d(self.locate(th2))
+        z = np.full((th2.shape[0], self.nz), np.nan)
+        ok = idx >= 0
+        if ok.any():
+            z[ok] = np.einsum("nij,nj->ni", self.law_F[idx[ok]], th2[ok]) + self.law_g[idx[ok]]
+        return z[0] if single else z
+
+    def bounding_boxes(self):
+        """Axis-aligned bounding box of every region (original units), shape (n_regions, 2, nθ).
+
+        Computed on first use (2·nθ small LPs per region) and cached.
+        """
+        if "bbox" not in self._cache:
+            self._cache["bbox"] = _bounding_boxes(self)
+        return self._cache["bbox"]
+
+    def search_tree(self):
+        """The k-d tree over region bounding boxes used by :meth:`locate` (built on first use)."""
+        if "tree" not in self._cache:
+            bb = self.bounding_boxes()
+            hw = 0.5 * (self.upper - self.lower)
+            pad = 2.0 * self.tol * hw  # the location tolerance, in original units, and margin
+            self._cache["tree"] = _regions.SearchTree.build(
+                bb[:, 0] - pad, bb[:, 1] + pad, self.lower, self.upper
+            )
+        return self._cache["tree"]
+
+    # -- plain arrays for the cache ------------------------------------------------------------
+    def to_arrays(self):
+        """All data as plain numpy arrays and Python scalars (keys are stable; for HDF5).
+
+        ``stats`` entries become ``"stats.<name>"`` scalars.
+        """
+        out = {
+            "n_regions": int(self.n_regions),
+            "nz": int(self.nz),
+            "ntheta": int(self.ntheta),
+            "tol": float(self.tol),
+        }
+        for name in (
+            "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius "
+            "H F G W S c"
+        ).split():
+            out[name] = np.asarray(getattr(self, name))
+        for k, v in self.stats.items():
+            out[f"stats.{k}"] = v
+        return out
+
+    @classmethod
+    def from_arrays(cls, d):
+        """Inverse of :meth:`to_arrays` (accepts numpy scalars / 0-d arrays for the scalars)."""
+        stats = {k[len("stats.") :]: _scalar(v) for k, v in d.items() if k.startswith("stats.")}
+        arr = {
+            name: np.asarray(d[name])
+            for name in (
+                "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius "
+                "H F G W S c"
+            ).split()
+        }
+        arr["offsets"] = arr["offsets"].astype(np.int64)
+        arr["active"] = arr["active"].astype(bool)
+        return cls(
+            n_regions=int(_scalar(d["n_regions"])),
+            nz=int(_scalar(d["nz"])),
+            ntheta=int(_scalar(d["ntheta"])),
+            tol=float(_scalar(d["tol"])),
+            stats=stats,
+            **arr,
+        )
+
+
+def _scalar(v):
+    v = np.asarray(v)
+    if v.ndim == 0:
+        v = v.item()
+    if isinstance(v, bytes):
+        v = v.decode()
+    return v
+
+
+# --------------------------------------------------------------------------------------------
+# Normalisation
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Normalised:
+    """The least-distance form in the scaled box (see module docstring), rows of M unit norm."""
+
+    M: np.ndarray  # (m, nz)
+    MM: np.ndarray  # (m, m) = M Mᵀ
+    d: np.ndarray  # (m,)
+    E: np.ndarray  # (m, nθ) (θ̃ coordinates)
+    T: np.ndarray  # (p, nθ) parameter-only rows  T θ̃ ≤ t  (unit norm)
+    t: np.ndarray  # (p,)
+    rows: np.ndarray  # (m,) original row index of each kept row
+    twin: np.ndarray  # (m_orig,) kept-row index each original row maps to, -1 if none
+    centre: np.ndarray
+    halfwidth: np.ndarray
+    LinvT_Mt: np.ndarray  # (nz, m)  L^{-T} Mᵀ
+    HinvF: np.ndarray  # (nz, nθ)  H^{-1} F  (original θ)
+    Hinvc: np.ndarray  # (nz,)
+    infeasible: bool  # a parameter-only row fails on the whole box
+
+
+def _normalise(H, F, G, W, S, c, lower, upper):
+    nz = H.shape[0]
+    L = np.linalg.cholesky(H)
+    # M = G L^{-T}: solve L Mᵀ = Gᵀ.
+    M = sla.solve_triangular(L, G.T, lower=True).T
+    cf = (L, True)
+    HinvF = sla.cho_solve(cf, F)
+    Hinvc = sla.cho_solve(cf, c)
+    d = W + G @ Hinvc
+    E = S + G @ HinvF
+    centre = 0.5 * (upper + lower)
+    hw = 0.5 * (upper - lower)
+    d = d + E @ centre
+    E = E * hw[None, :]
+    norms = np.linalg.norm(M, axis=1)
+    scale = max(1.0, float(norms.max(initial=0.0)))
+    zero = norms <= 1e-12 * scale
+    # Parameter-only rows: 0 ≤ d + E θ̃  <=>  -E θ̃ ≤ d.
+    T = -E[zero]
+    t = d[zero]
+    tn = np.linalg.norm(T, axis=1)
+    infeasible = bool(np.any((tn <= _ZERO_ROW) & (t < -_TOUCH)))
+    keep_t = tn > _ZERO_ROW
+    T = T[keep_t] / tn[keep_t, None]
+    t = t[keep_t] / tn[keep_t]
+    idx = np.flatnonzero(~zero)
+    Mk = M[idx] / norms[idx, None]
+    dk = d[idx] / norms[idx]
+    Ek = E[idx] / norms[idx, None]
+    # Drop duplicated rows (same normal, offset and parameter dependence).
+    X = np.hstack([Mk, dk[:, None], Ek])
+    xs = 1e-10 * (1.0 + np.abs(X).max(axis=1))
+    twin = np.full(G.shape[0], -1, dtype=np.int64)
+    kept: list[int] = []
+    for pos in range(len(idx)):
+        if kept:
+            diff = np.abs(X[kept] - X[pos]).max(axis=1)
+            hit = np.flatnonzero(diff <= xs[pos])
+            if len(hit):
+                twin[idx[pos]] = hit[0]
+                continue
+        twin[idx[pos]] = len(kept)
+        kept.append(pos)
+    kept_a = np.array(kept, dtype=np.int64)
+    Mk, dk, Ek = Mk[kept_a], dk[kept_a], Ek[kept_a]
+    LinvT_Mt = sla.solve_triangular(L.T, Mk.T, lower=False) if len(kept_a) else np.zeros((nz, 0))
+    return _Normalised(
+        M=Mk,
+        MM=Mk @ Mk.T,
+        d=dk,
+        E=Ek,
+        T=T,
+        t=t,
+        rows=idx[kept_a],
+        twin=twin,
+        centre=centre,
+        halfwidth=hw,
+        LinvT_Mt=LinvT_Mt,
+        HinvF=HinvF,
+        Hinvc=Hinvc,
+        infeasible=infeasible,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Small solves (daqp)
+# --------------------------------------------------------------------------------------------
+
+
+class _Counter:
+    """Mutable solve counters (kept out of the frozen result until the end)."""
+
+    def __init__(self):
+        self.lps = 0
+        self.qps = 0
+
+
+def _ldp_feasible(R, r, margin, n, counter, box=True):
+    """Is {θ̃ : R θ̃ ≤ r - margin, -1 + margin ≤ θ̃ ≤ 1 - margin} non-empty? Rows of R unit norm.
+
+    Returns (feasible, point). With ``margin = tol`` this asks whether the region holds a ball
+    of radius tol (its Chebyshev radius is ≥ tol); with a small negative margin whether it is
+    non-empty at all. ``box=False`` leaves the box out (when it is among the rows).
+    """
+    counter.lps += 1
+    k = R.shape[0]
+    if box:
+        if margin >= 1.0:
+            return False, None
+        bu = np.concatenate([np.full(n, 1.0 - margin), r - margin])
+        bl = np.concatenate([np.full(n, -1.0 + margin), np.full(k, -_INF)])
+    else:
+        bu = r - margin
+        bl = np.full(k, -_INF)
+    x, _, flag, _ = daqp.solve(
+        _EYE[n],
+        _ZEROS[n],
+        R,
+        bu,
+        bl,
+        np.zeros(len(bu), dtype=np.int32),
+        primal_tol=_DAQP_PRIMAL_TOL,
+    )
+    return flag == 1, x
+
+
+_EYE = {n: np.eye(n) for n in range(1, 64)}
+_ZEROS = {n: np.zeros(n) for n in range(1, 64)}
+
+
+def _chebyshev(R, r, n, counter):
+    """Chebyshev ball of {θ̃ : R θ̃ ≤ r} (unit rows; the box must be among the rows).
+
+    Returns (centre (n,), radius). An LP in (θ̃, ρ): max ρ s.t. R θ̃ + ρ ≤ r, solved by daqp's
+    proximal-point LP mode.
+    """
+    counter.lps += 1
+    k = R.shape[0]
+    Ar = np.hstack([R, np.ones((k, 1))])
+    f = np.zeros(n + 1)
+    f[-1] = -1.0
+    x, _, flag, _ = daqp.solve(
+        np.zeros((n + 1, n + 1)),
+        f,
+        Ar,
+        r,
+        np.full(k, -_INF),
+        np.zeros(k, dtype=np.int32),
+        eps_prox=1e-2,
+        primal_tol=_DAQP_PRIMAL_TOL,
+    )
+    if flag != 1:
+        # Fall back to HiGHS (slower, robust).
+        from scipy.optimize import linprog
+
+        res = linprog(
+            f, A_ub=Ar, b_ub=r, bounds=[(None, None)] * n + [(None, None)], method="highs"
+        )
+        x = res.x
+    return x[:n], float(x[n])
+
+
+# --------------------------------------------------------------------------------------------
+# Regions of an active set
+# --------------------------------------------------------------------------------------------
+
+
+def _licq_factor(nrm, act):
+    """Cholesky factor of M_A M_Aᵀ, or None when LICQ fails."""
+    K = nrm.MM[np.ix_(act, act)]
+    try:
+        Lk = np.linalg.cholesky(K)
+    except np.linalg.LinAlgError:
+        return None
+    if np.min(np.diag(Lk)) < _LICQ_TOL:
+        return None
+    return Lk
+
+
+def _region_rows(nrm, act, Lk):
+    """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
+
+    Rows: λ_A(θ̃) ≥ 0 for the active constraints (first ``len(act)`` rows), the slacks of the
+    inactive ones, then the parameter-only rows.
+
+    Rows that do not depend on θ̃ are constants. A negative one makes the region empty. A zero
+    one (a multiplier or a slack that vanishes on the whole region: a constraint weakly active
+    everywhere, or several bases of one degenerate vertex) is decided by a lexicographic
+    perturbation of the right-hand sides, d_i ← d_i + ε^(i+1): the row holds iff its first
+    non-zero coefficient on the perturbation is positive. This picks exactly one of the active
+    sets that would otherwise describe the same (or overlapping) regions with the same law, so
+    the kept regions do not overlap.
+
+    Returns (R, r, status) with status "ok", "empty" or "lex" (non-empty only for ε = 0:
+    explored, never kept).
+    """
+    m = nrm.M.shape[0]
+    mask = np.ones(m, dtype=bool)
+    act = np.asarray(act, dtype=np.int64)
+    mask[act] = False
+    inact = np.flatnonzero(mask)
+    na = len(act)
+    if na:
+        # λ = -K⁻¹(d_A + E_A θ̃) ≥ 0  <=>  K⁻¹E_A θ̃ ≤ -K⁻¹d_A.
+        KiE = sla.cho_solve((Lk, True), nrm.E[act])
+        Kid = sla.cho_solve((Lk, True), nrm.d[act])
+        # P = MM[I, A] K⁻¹; slack_I = d_I + E_I θ̃ - P(d_A + E_A θ̃) ≥ 0.
+        MIA = nrm.MM[np.ix_(inact, act)]
+        Rs = -(nrm.E[inact] - MIA @ KiE)
+        rs = nrm.d[inact] - MIA @ Kid
+        R = np.vstack([KiE, Rs, nrm.T])
+        r = np.concatenate([-Kid, rs, nrm.t])
+    else:
+        MIA = np.zeros((m, 0))
+        R = np.vstack([-nrm.E, nrm.T])
+        r = np.concatenate([nrm.d, nrm.t])
+    norms = np.linalg.norm(R, axis=1)
+    const = norms <= _ZERO_ROW * np.maximum(1.0, np.abs(r))
+    status = "ok"
+    if const.any():
+        rc = r[const]
+        if np.any(rc < -_ZERO_CONST):
+            return None, None, "empty"
+        for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
+            if pos >= na + len(inact):
+                continue  # parameter-only rows never vanish (zero ones were removed)
+            if not _lex_positive(nrm, act, inact, Lk, MIA, pos):
+                status = "lex"
+                break
+    keep = ~const
+    R = R[keep] / norms[keep, None]
+    r = r[keep] / norms[keep]
+    return R, r, status
+
+
+def _lex_positive(nrm, act, inact, Lk, MIA, pos):
+    """Sign of the perturbation term of a vanishing row (see :func:`_region_rows`)."""
+    na = len(act)
+    if pos < na:
+        # λ_i = -[K⁻¹]_i (d_A + δ_A + ...): coefficients on δ at the active indices.
+        e = np.zeros(na)
+        e[pos] = 1.0
+        coef = -sla.cho_solve((Lk, True), e)
+        idx = act
+    else:
+        j = inact[pos - na]
+        # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MIA_j K⁻¹.
+        pj = sla.cho_solve((Lk, True), MIA[pos - na]) if na else np.zeros(0)
+        coef = np.concatenate([[1.0], -pj])
+        idx = np.concatenate([[j], act])
+    order = np.argsort(idx)
+    for cf in coef[order]:
+        if abs(cf) > 1e-9:
+            return cf > 0
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# Exploration
+# --------------------------------------------------------------------------------------------
+
+
+def _bits(x):
+    """Indices of the set bits of a Python int."""
+    out = []
+    while x:
+        low = x & -x
+        out.append(low.bit_length() - 1)
+        x ^= low
+    return out
+
+
+def _pair_compatibility(nrm, counter):
+    """Which constraints can be active, and which pairs can be active together, in the box.
+
+    One feasibility problem in (θ̃, v) per constraint and per pair of possible constraints:
+    ``M v - E θ̃ ≤ d`` with the chosen rows as equalities, the parameter rows and the box.
+    The rows are relaxed by ``_TOUCH`` so that numerical noise never prunes a real pair.
+
+    Returns (possible: int bit mask, compat: list of int bit masks, pruned pairs count).
+    """
+    m, nz = nrm.M.shape
+    n = nrm.E.shape[1]
+    p = len(nrm.t)
+    A = np.vstack([np.hstack([-nrm.E, nrm.M]), np.hstack([nrm.T, np.zeros((p, nz))])])
+    bu0 = np.concatenate([np.ones(n), np.full(nz, _INF), nrm.d + _TOUCH, nrm.t + _TOUCH])
+    bl0 = np.concatenate([-np.ones(n), np.full(nz, -_INF), np.full(m + p, -_INF)])
+    H = np.eye(n + nz)
+    f = np.zeros(n + nz)
+    off = n + nz
+
+    def feasible(ids):
+        counter.lps += 1
+        sense = np.zeros(off + m + p, dtype=np.int32)
+        bu = bu0.copy()
+        bl = bl0.copy()
+        for i in ids:
+            sense[off + i] = 5
+            bu[off + i] = nrm.d[i]
+            bl[off + i] = nrm.d[i]
+        _, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-10)
+        return flag == 1
+
+    can = [feasible([i]) for i in range(m)]
+    possible = 0
+    for i in range(m):
+        if can[i]:
+            possible |= 1 << i
+    compat = [0] * m
+    pruned = 0
+    for i in range(m):
+        if not can[i]:
+            continue
+        for j in range(i + 1, m):
+            if not can[j]:
+                continue
+            if feasible([i, j]):
+                compat[i] |= 1 << j
+                compat[j] |= 1 << i
+            else:
+                pruned += 1
+    return possible, compat, pruned
+
+
+def _initial_active_set(nrm, counter, theta_s=None):
+    """Optimal active set (list of kept-row indices) at θ̃ (default: a feasible point near the
+    centre), or None if no parameter in the box is feasible."""
+    m, nz = nrm.M.shape
+    n = nrm.E.shape[1]
+    if theta_s is None:
+        theta_s = np.zeros(n)
+        if len(nrm.t) and np.any(nrm.T @ theta_s > nrm.t):
+            theta_s = None
+        else:
+            act = _qp_active_set(nrm, theta_s, counter)
+            if act is not None:
+                return act, theta_s
+        theta_s = _feasible_parameter(nrm, counter)
+        if theta_s is None:
+            return None, None
+    return _qp_active_set(nrm, theta_s, counter), theta_s
+
+
+def _qp_active_set(nrm, theta_s, counter):
+    """Solve min ½‖v‖² s.t. M v ≤ d + E θ̃ with daqp; active set from positive multipliers."""
+    m, nz = nrm.M.shape
+    counter.qps += 1
+    if m == 0:
+        return []
+    b = nrm.d + nrm.E @ theta_s
+    _, _, flag, info = daqp.solve(
+        np.eye(nz),
+        np.zeros(nz),
+        nrm.M,
+        b,
+        np.full(m, -_INF),
+        np.zeros(m, dtype=np.int32),
+        primal_tol=1e-12,
+    )
+    if flag != 1:
+        return None
+    lam = np.asarray(info["lam"])
+    return [int(i) for i in np.flatnonzero(lam > 0)]
+
+
+def _feasible_parameter(nrm, counter):
+    """Chebyshev centre of the feasible set in (θ̃, v) space, or None if it is empty."""
+    m, nz = nrm.M.shape
+    n = nrm.E.shape[1]
+    p = len(nrm.t)
+    A = np.vstack(
+        [
+            np.hstack([-nrm.E, nrm.M]),
+            np.hstack([nrm.T, np.zeros((p, nz))]),
+            np.hstack([np.eye(n), np.zeros((n, nz))]),
+            np.hstack([-np.eye(n), np.zeros((n, nz))]),
+        ]
+    )
+    b = np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
+    nr = np.linalg.norm(A, axis=1)
+    from scipy.optimize import linprog
+
+    counter.lps += 1
+    cost = np.zeros(n + nz + 1)
+    cost[-1] = -1.0
+    res = linprog(
+        cost,
+        A_ub=np.hstack([A, nr[:, None]]),
+        b_ub=b,
+        bounds=[(None, None)] * (n + nz) + [(0.0, 1.0)],
+        method="highs",
+    )
+    if res.status != 0 or res.x[-1] < 0:
+        return None
+    th = res.x[:n]
+    if res.x[-1] <= 0:
+        # Feasible set has no interior in (θ̃, v); the point still is feasible.
+        pass
+    return th
+
+
+def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state):
+    """Graph search over active sets; fills ``state`` (visited set, kept regions)."""
+    m, nz = nrm.M.shape
+    n = nrm.E.shape[1]
+    visited = state["visited"]
+    kept = state["kept"]
+    possible, compat = state["possible"], state["compat"]
+    queue = deque()
+    for s in seeds:
+        mask = 0
+        for i in s:
+            mask |= 1 << i
+        if mask not in visited:
+            visited.add(mask)
+            queue.append(mask)
+    last_report = time.perf_counter()
+    while queue:
+        now = time.perf_counter()
+        if progress is not None and now - last_report >= 0.2:
+            progress(len(kept), len(queue), now - t0)
+            last_report = now
+        if time_limit is not None and now - t0 > time_limit:
+            raise BuildLimitError(
+                f"mpQP build stopped at the time limit of {time_limit:g} s with {len(kept)} "
+                f"regions found and {len(queue)} candidates still queued"
+            )
+        mask = queue.popleft()
+        state["candidates"] += 1
+        act = _bits(mask)
+        explore_down = False  # supersets
+        explore_up = False  # subsets
+        if len(act) > nz:
+            state["licq_failures"] += 1
+            explore_up = True
+        else:
+            Lk = _licq_factor(nrm, act) if act else np.zeros((0, 0))
+            if Lk is None:
+                state["licq_failures"] += 1
+                explore_up = True
+            else:
+                R, r, status = _region_rows(nrm, act, Lk)
+                if status == "lex":
+                    state["lex"] += 1
+                    explore_up = explore_down = True
+                elif status == "ok":
+                    thick, x = _ldp_feasible(R, r, tol, n, counter)
+                    if thick:
+                        kept.append((mask, act, x))
+                        if max_regions is not None and len(kept) > max_regions:
+                            raise BuildLimitError(
+                                f"mpQP build stopped: more than max_regions={max_regions} "
+                                f"regions ({len(kept)} found, {len(queue)} candidates queued)"
+                            )
+                        explore_up = explore_down = True
+                    else:
+                        touch, _ = _ldp_feasible(R, r, -_TOUCH, n, counter)
+                        if touch:
+                            state["thin"] += 1
+                            explore_up = explore_down = True
+        if explore_up:
+            for i in act:
+                sub = mask & ~(1 << i)
+                if sub not in visited:
+                    visited.add(sub)
+                    queue.append(sub)
+        if explore_down and len(act) <= nz:
+            allowed = possible & ~mask
+            for i in act:
+                allowed &= compat[i]
+            for j in _bits(allowed):
+                sup = mask | (1 << j)
+                if sup not in visited:
+                    visited.add(sup)
+                    queue.append(sup)
+
+
+def _kept_locate(nrm, kept_rows, theta_s, tol):
+    """Which sample points (scaled) lie in no kept region (within tol)."""
+    inside = np.zeros(theta_s.shape[0], dtype=bool)
+    for R, r in kept_rows:
+        inside |= np.all(r[:, None] - R @ theta_s.T >= -tol, axis=0)
+    return ~inside
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------------------------
+
+
+def solve_mpqp(
+    H,
+    F,
+    G,
+    W,
+    S,
+    lower,
+    upper,
+    c=None,
+    *,
+    tol=1e-6,
+    max_regions=None,
+    time_limit=None,
+    progress=None,
+    repair_samples=2000,
+    seed=0,
+):
+    r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
+
+    .. math::
+
+        \min_z \tfrac12 z^T H z + (F\theta + c)^T z \quad\text{s.t.}\quad
+        G z \le W + S\theta, \quad \text{lower} \le \theta \le \text{upper}
+
+    Parameters
+    ----------
+    H : array_like, shape (nz, nz)
+        Symmetric positive definite.
+    F : array_like, shape (nz, ntheta)
+    G : array_like, shape (m, nz)
+    W : array_like, shape (m,)
+    S : array_like, shape (m, ntheta)
+    lower, upper : array_like, shape (ntheta,)
+        The parameter box; ``upper > lower`` in every coordinate.
+    c : array_like, shape (nz,), optional
+        Constant linear cost term (default 0).
+    tol : float
+        The one tolerance, in the box scaled to [-1, 1]: regions with a Chebyshev radius below
+        it are not kept; a point is inside a region when its scaled slacks are ≥ -tol.
+    max_regions : int, optional
+        Raise :class:`BuildLimitError` once more regions than this are found.
+    time_limit : float, optional
+        Seconds; raise :class:`BuildLimitError` when exceeded.
+    progress : callable, optional
+        ``progress(regions_found, queue_length, elapsed_s)``, called about every 0.2 s.
+    repair_samples : int
+        Random parameters checked after the exploration (see module docstring); 0 disables.
+    seed : int
+        Seed of those samples.
+
+    Returns
+    -------
+    Partition
+        With 0 regions if no parameter in the box makes the QP feasible.
+
+    Raises
+    ------
+    BuildLimitError
+        When ``max_regions`` or ``time_limit`` is exceeded.
+    ValueError
+        On inconsistent shapes, a non-positive-definite H or an empty box.
+    """
+    with threadpool_limits(limits=1):
+        return _solve(
+            H,
+            F,
+            G,
+            W,
+            S,
+            lower,
+            upper,
+            c,
+            tol,
+            max_regions,
+            time_limit,
+            progress,
+            repair_samples,
+            seed,
+        )
+
+
+def _check(H, F, G, W, S, lower, upper, c):
+    H = np.array(H, dtype=float)
+    F = np.array(F, dtype=float)
+    G = np.array(G, dtype=float)
+    W = np.array(W, dtype=float).reshape(-1)
+    S = np.array(S, dtype=float)
+    lower = np.array(lower, dtype=float).reshape(-1)
+    upper = np.array(upper, dtype=float).reshape(-1)
+    nz = H.shape[0]
+    if H.shape != (nz, nz):
+        raise ValueError(f"H must be square, got {H.shape}")
+    ntheta = lower.shape[0]
+    if F.ndim == 1:
+        F = F.reshape(nz, -1)
+    if G.ndim == 1:
+        G = G.reshape(-1, nz)
+    m = G.shape[0]
+    if S.ndim == 1:
+        S = S.reshape(m, -1)
+    c = np.zeros(nz) if c is None else np.array(c, dtype=float).reshape(-1)
+    shapes = {
+        "F": (F.shape, (nz, ntheta)),
+        "G": (G.shape, (m, nz)),
+        "W": (W.shape, (m,)),
+        "S": (S.shape, (m, ntheta)),
+        "upper": (upper.shape, (ntheta,)),
+        "c": (c.shape, (nz,)),
+    }
+    for name, (got, want) in shapes.items():
+        if got != want:
+            raise ValueError(f"{name} must have shape {want}, got {got}")
+    if not np.all(upper > lower):
+        raise ValueError("the parameter box must have upper > lower in every coordinate")
+    for name, a in (
+        ("H", H),
+        ("F", F),
+        ("G", G),
+        ("W", W),
+        ("S", S),
+        ("c", c),
+        ("lower", lower),
+        ("upper", upper),
+    ):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} has non-finite entries")
+    if np.max(np.abs(H - H.T)) > 1e-9 * max(1.0, np.max(np.abs(H))):
+        raise ValueError("H must be symmetric")
+    H = 0.5 * (H + H.T)
+    try:
+        np.linalg.cholesky(H)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError("H must be positive definite") from exc
+    return H, F, G, W, S, lower, upper, c
+
+
+def _solve(
+    H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed
+):
+    t0 = time.perf_counter()
+    H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
+    n = lower.shape[0]
+    counter = _Counter()
+    nrm = _normalise(H, F, G, W, S, c, lower, upper)
+    m = nrm.M.shape[0]
+    state = {
+        "visited": set(),
+        "kept": [],
+        "candidates": 0,
+        "licq_failures": 0,
+        "thin": 0,
+        "repairs": 0,
+        "lex": 0,
+    }
+    stats_extra = {}
+    if nrm.infeasible:
+        seeds = []
+        pruned = 0
+    else:
+        t_pair = time.perf_counter()
+        possible, compat, pruned = _pair_compatibility(nrm, counter)
+        stats_extra["pair_seconds"] = time.perf_counter() - t_pair
+        state["possible"], state["compat"] = possible, compat
+        act0, _ = _initial_active_set(nrm, counter)
+        seeds = [] if act0 is None else [act0]
+    t_explore = time.perf_counter()
+    if seeds:
+        _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state)
+        # Repair check: random parameters that no kept region contains get a QP solve.
+        if repair_samples:
+            rng = np.random.default_rng(seed)
+            samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
+            for _ in range(10):
+                kept_rows = [
+                    _region_rows(nrm, act, _licq_factor(nrm, act) if act else None)[:2]
+                    for _, act, _ in state["kept"]
+                ]
+                miss = np.flatnonzero(_kept_locate(nrm, kept_rows, samples, tol))
+                new_seeds = []
+                for k in miss:
+                    if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
+                        continue  # violates a parameter-only constraint: infeasible
+                    act, _ = _initial_active_set(nrm, counter, samples[k])
+                    if act is None:
+                        continue  # infeasible parameter: correctly outside every region
+                    mask = sum(1 << i for i in act)
+                    if mask not in state["visited"]:
+                        new_seeds.append(act)
+                    else:
+                        state.setdefault("unresolved", 0)
+                        state["unresolved"] += 1
+                if not new_seeds:
+                    break
+                state["repairs"] += len(new_seeds)
+                _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, new_seeds, state)
+    stats_extra["explore_seconds"] = time.perf_counter() - t_explore
+    t_final = time.perf_counter()
+    part = _finalise(nrm, H, F, G, W, S, c, lower, upper, tol, state, counter)
+    stats_extra["finalise_seconds"] = time.perf_counter() - t_final
+    stats = {
+        "lps": counter.lps,
+        "qps": counter.qps,
+        "candidates": state["candidates"],
+        "pruned_pairs": pruned,
+        "licq_failures": state["licq_failures"],
+        "thin": state["thin"],
+        "lex_rejected": state["lex"],
+        "repairs": state["repairs"],
+        "unresolved": state.get("unresolved", 0),
+        "constraints_used": m,
+        **stats_extra,
+        "build_seconds": time.perf_counter() - t0,
+    }
+    if progress is not None:
+        progress(part["n_regions"], 0, stats["build_seconds"])
+    return Partition(**{**part, "stats": stats})
+
+
+def _minimal_rows(R, r, n, counter, rng=None):
+    """Non-redundant rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows, box rows included).
+
+    1. Rows that hold on the whole box (min over the box of r - Rθ̃ = r - ‖R‖₁ ≥ 0) are dropped.
+    2. The Chebyshev ball of what is left (one LP) gives an interior point; rays from it in
+       random directions certify the rows they hit first as facets (vectorised, no solve).
+    3. Each remaining row i is a facet iff {R_j θ̃ ≤ r_j (j ≠ i), R_i θ̃ ≥ r_i + 1e-9} is
+       non-empty: one least-distance problem.
+
+    Returns (R_min, r_min, chebyshev centre (scaled), chebyshev radius (scaled)).
+    """
+    need = r - np.abs(R).sum(axis=1) < 0
+    Rn = np.vstack([R[need], np.eye(n), -np.eye(n)])
+    rn = np.concatenate([r[need], np.ones(2 * n)])
+    cc, rad = _chebyshev(Rn, rn, n, counter)
+    k = len(rn)
+    facet = np.zeros(k, dtype=bool)
+    if rng is None:
+        rng = np.random.default_rng(12345)
+    U = rng.standard_normal((n, 8 * n + 16))
+    slack = rn - Rn @ cc  # ≥ rad > 0
+    speed = Rn @ U  # (k, rays)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(speed > 1e-12, slack[:, None] / speed, np.inf)
+    order = np.argsort(t, axis=0)
+    t_sorted = np.take_along_axis(t, order[:2], axis=0)
+    clear = t_sorted[1] - t_sorted[0] > 1e-9 * (1.0 + t_sorted[0])
+    facet[order[0, clear & np.isfinite(t_sorted[0])]] = True
+    alive = np.ones(k, dtype=bool)
+    for i in np.flatnonzero(~facet):
+        alive[i] = False
+        Rt = np.vstack([Rn[alive], -Rn[i : i + 1]])
+        rt = np.concatenate([rn[alive], [-(rn[i] + 1e-9)]])
+        ok, _ = _ldp_feasible(Rt, rt, 0.0, n, counter, box=False)
+        # A facet stays; a redundant row leaves the later tests too (dropping a redundant row
+        # does not change the polytope).
+        alive[i] = ok
+    keep = alive
+    return Rn[keep], rn[keep], cc, rad
+
+
+def _affine_law(H, F, G, W, S, c, rows):
+    """z*(θ) = Fz θ + gz for the active rows ``rows`` of G, by a null-space KKT solve.
+
+    With G_Aᵀ = Y R (QR) and N an orthonormal basis of the null space of G_A:
+    z = Y R⁻ᵀ (W_A + S_A θ) + N z_N,  z_N = -(NᵀHN)⁻¹ Nᵀ (H Y R⁻ᵀ (W_A + S_A θ) + Fθ + c).
+    H⁻¹ is never formed (the study's H has cond ≈ 5e9), a fully active set (|A| = nz) gives z
+    from G_A alone, and two steps of iterative refinement with the KKT residual computed in
+    extended precision (``np.longdouble``) make the law accurate to the data's last digits.
+
+    Returns (Fz (nz, nθ), gz (nz,)).
+    """
+    nz = H.shape[0]
+    Fc = np.hstack([F, c[:, None]])  # affine data as [linear | constant]
+    k = len(rows)
+    GA = G[rows]
+    bA = np.hstack([S[rows], W[rows][:, None]])
+    if k:
+        Q, R = np.linalg.qr(GA.T, mode="complete")
+        Y, N, Rk = Q[:, :k], Q[:, k:], R[:k, :k]
+    else:
+        Y, N, Rk = np.zeros((nz, 0)), np.eye(nz), None
+    NHN = sla.cho_factor(N.T @ H @ N, lower=True) if k < nz else None
+
+    def kkt_solve(r_stat, r_prim):
+        # Solve H z + G_Aᵀ λ = r_stat, G_A z = r_prim for z (λ not needed).
+        zY = Y @ sla.solve_triangular(Rk, r_prim, trans="T", lower=False) if k else 0.0 * r_stat
+        if NHN is None:
+            return zY
+        return zY + N @ sla.cho_solve(NHN, N.T @ (r_stat - H @ zY))
+
+    z = kkt_solve(-Fc, bA)
+    if k < nz:
+        # Iterative refinement; residuals of the stationarity condition projected on the null
+        # space (the multipliers absorb the range part) and of the active constraints.
+        Hl, Fl = H.astype(np.longdouble), Fc.astype(np.longdouble)
+        Gl, bl = GA.astype(np.longdouble), bA.astype(np.longdouble)
+        for _ in range(2):
+            zl = z.astype(np.longdouble)
+            r_stat = (-Fl - Hl @ zl).astype(float)
+            r_prim = (bl - Gl @ zl).astype(float) if k else np.zeros((0, Fc.shape[1]))
+            z = z + kkt_solve(r_stat, r_prim)
+    return z[:, :-1], z[:, -1]
+
+
+def _finalise(nrm, H, F, G, W, S, c, lower, upper, tol, state, counter):
+    """Redundancy removal, Chebyshev balls, laws and active sets of the kept regions."""
+    nz, n = H.shape[0], lower.shape[0]
+    m_orig = G.shape[0]
+    kept = state["kept"]
+    nr = len(kept)
+    ctr, hw = nrm.centre, nrm.halfwidth
+    A_list, b_list = [], []
+    offsets = np.zeros(nr + 1, dtype=np.int64)
+    law_F = np.zeros((nr, nz, n))
+    law_g = np.zeros((nr, nz))
+    active = np.zeros((nr, m_orig), dtype=bool)
+    cheb_c = np.zeros((nr, n))
+    cheb_r = np.zeros(nr)
+    for k, (_, act, _) in enumerate(kept):
+        Lk = _licq_factor(nrm, act) if act else None
+        R, r, _ = _region_rows(nrm, act, Lk)
+        Rn, rn, cc, rad = _minimal_rows(R, r, n, counter)
+        cheb_c[k] = ctr + hw * cc
+        cheb_r[k] = rad
+        # Back to original units: R θ̃ ≤ r with θ̃ = (θ - ctr)/hw.
+        A_list.append(Rn / hw[None, :])
+        b_list.append(rn + (Rn / hw[None, :]) @ ctr)
+        offsets[k + 1] = offsets[k] + len(rn)
+        law_F[k], law_g[k] = _affine_law(H, F, G, W, S, c, nrm.rows[act])
+        kept_active = np.zeros(len(nrm.rows) + 1, dtype=bool)
+        kept_active[act] = True
+        active[k] = kept_active[nrm.twin]  # twin == -1 picks the last (False) entry
+    A = np.vstack(A_list) if A_list else np.zeros((0, n))
+    b = np.concatenate(b_list) if b_list else np.zeros(0)
+    return dict(
+        n_regions=nr,
+        nz=nz,
+        ntheta=n,
+        lower=lower,
+        upper=upper,
+        tol=float(tol),
+        A=A,
+        b=b,
+        offsets=offsets,
+        law_F=law_F,
+        law_g=law_g,
+        active=active,
+        chebyshev_centre=cheb_c,
+        chebyshev_radius=cheb_r,
+        H=H,
+        F=F,
+        G=G,
+        W=W,
+        S=S,
+        c=c,
+    )
+
+
+def _bounding_boxes(part):
+    """Bounding box of every region by 2·nθ LPs each (daqp), in original units."""
+    n = part.ntheta
+    out = np.zeros((part.n_regions, 2, n))
+    counter = _Counter()
+    with threadpool_limits(limits=1):
+        for i in range(part.n_regions):
+            Ai = part.A[part.offsets[i] : part.offsets[i + 1]]
+            bi = part.b[part.offsets[i] : part.offsets[i + 1]]
+            for k in range(n):
+                for sgn, col in ((-1.0, 0), (1.0, 1)):
+                    f = np.zeros(n)
+                    f[k] = -sgn  # minimise -sgn θ_k
+                    x, _, flag, _ = daqp.solve(
+                        np.zeros((n, n)),
+                        f,
+                        Ai,
+                        bi,
+                        np.full(len(bi), -_INF),
+                        np.zeros(len(bi), dtype=np.int32),
+                        eps_prox=1e-2,
+                    )
+                    counter.lps += 1
+                    if flag == 1:
+                        out[i, col, k] = x[k]
+                    else:
+                        out[i, col, k] = part.lower[k] if col == 0 else part.upper[k]
+    return out
