@@ -62,12 +62,12 @@ CACHE_DIR_ENV = "DIPCTL_CACHE_DIR"
 
 #: Length of a key in hex characters (128 bits of sha256: collisions are not a concern).
 KEY_LENGTH = 32
-_KEY_RE = re.compile(rf"^[0-9a-f]{{{KEY_LENGTH}}}$")
+_KEY_RE = re.compile(rf"[0-9a-f]{{{KEY_LENGTH}}}")
 # The only file names the cache ever creates (and so the only ones clear() may remove).
-_ENTRY_RE = re.compile(rf"^(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5$")
-_ASIDE_RE = re.compile(rf"^(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.corrupt-[0-9TZ.-]+$")
-_TMP_RE = re.compile(rf"^(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.tmp-(?P<pid>[0-9]+)-[0-9a-f]+$")
-_LOCK_RE = re.compile(rf"^(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.lock$")
+_ENTRY_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5")
+_ASIDE_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.corrupt-[0-9TZ.-]+")
+_TMP_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.tmp-(?P<pid>[0-9]+)-[0-9a-f]+")
+_LOCK_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.lock")
 
 #: Arrays at least this large are gzip-compressed; below it the chunk/filter overhead does not pay.
 _COMPRESS_MIN_BYTES = 64 * 1024
@@ -505,7 +505,7 @@ def get_or_build(
     3. Build, write ``<key>.h5.tmp-<pid>-<random>``, fsync, read it back, ``os.replace`` it onto
        ``<key>.h5``, fsync the folder, release the lock (the lock file is removed).
     """
-    if not isinstance(key, str) or not _KEY_RE.match(key):
+    if not isinstance(key, str) or not _KEY_RE.fullmatch(key):
         raise ValueError(f"invalid cache key {key!r}: expected {KEY_LENGTH} lowercase hex digits")
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
@@ -691,7 +691,7 @@ def list_entries(cache_dir) -> list[dict]:
         return []
     out = []
     for path in sorted(cache_dir.iterdir()):
-        m = _ENTRY_RE.match(path.name)
+        m = _ENTRY_RE.fullmatch(path.name)
         if m is None or not path.is_file():
             continue
         row = {
@@ -760,7 +760,7 @@ def clear(cache_dir, keys: Iterable[str] | None = None) -> int:
     wanted = None
     if keys is not None:
         wanted = set(keys)
-        bad = [k for k in wanted if not isinstance(k, str) or not _KEY_RE.match(k)]
+        bad = [k for k in wanted if not isinstance(k, str) or not _KEY_RE.fullmatch(k)]
         if bad:
             raise ValueError(f"invalid cache key(s): {', '.join(map(repr, sorted(bad)))}")
     if not cache_dir.is_dir():
@@ -786,10 +786,10 @@ def clear(cache_dir, keys: Iterable[str] | None = None) -> int:
 def _classify(name: str):
     """``(kind, key, pid)`` of a file name the cache creates, ``(None, None, None)`` otherwise."""
     for kind, regex in (("entry", _ENTRY_RE), ("aside", _ASIDE_RE), ("lock", _LOCK_RE)):
-        m = regex.match(name)
+        m = regex.fullmatch(name)
         if m:
             return kind, m["key"], None
-    m = _TMP_RE.match(name)
+    m = _TMP_RE.fullmatch(name)
     if m:
         return "tmp", m["key"], int(m["pid"])
     return None, None, None
