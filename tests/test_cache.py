@@ -419,7 +419,9 @@ def test_lock_is_released_when_the_builder_dies(tmp_path):
         proc.wait()
     assert (tmp_path / "c" / f"{KEY1}.lock").exists()  # left behind, but no longer held
     waits = []
-    entry = cache.get_or_build(tmp_path / "c", KEY1, Counter(), lock_timeout=5, on_wait=waits.append)
+    entry = cache.get_or_build(
+        tmp_path / "c", KEY1, Counter(), lock_timeout=5, on_wait=lambda: waits.append(1)
+    )
     assert entry.hit is False and waits == []
     assert sorted(os.listdir(tmp_path / "c")) == [f"{KEY1}.h5"]
 
