@@ -308,7 +308,17 @@ def _read(path: Path, expected_key: str, hit: bool) -> CacheEntry:
 def _open_h5(path, mode):
     # HDF5's own file locking is not needed (files are never modified in place, only replaced)
     # and fails on some network file systems, where it would make every file look corrupt.
-    return h5py.File(path, mode, locking=False)
+    if _HDF5_HAS_LOCKING_OPTION:
+        return h5py.File(path, mode, locking=False)
+    return h5py.File(path, mode)
+
+
+def _hdf5_has_locking_option():
+    v = h5py.version.hdf5_version_tuple[:3]
+    return v >= (1, 12, 1) or (1, 10, 7) <= v < (1, 11, 0)
+
+
+_HDF5_HAS_LOCKING_OPTION = _hdf5_has_locking_option()
 
 
 def _attr_str(v):
@@ -647,11 +657,13 @@ class _BuildLock:
             os.close(fd)  # locked a file its holder had already removed: try the current one
 
     def __exit__(self, *exc):
-        # Unlink while still holding the lock, so nobody can lock this inode and think it valid.
-        try:
-            self.path.unlink()
-        except FileNotFoundError:
-            pass
+        # Unlink while still holding the lock, so nobody can lock this inode and think it valid
+        # (and only if the name is still ours: never remove a lock file someone else holds).
+        if _same_file(self.fd, self.path):
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
         os.close(self.fd)  # releases the flock
         self.fd = None
         return False

@@ -247,15 +247,22 @@ def _flipped_data_byte(path):
 
 
 @pytest.mark.parametrize(
-    "damage",
-    [_truncate, _garbage, _wrong_schema, _wrong_key_attribute, _missing_group, _flipped_data_byte],
+    ("damage", "reason"),
+    [
+        (_truncate, "cannot read"),
+        (_garbage, "cannot read"),
+        (_wrong_schema, "schema_version"),
+        (_wrong_key_attribute, "key attribute"),
+        (_missing_group, "missing group 'problem'"),
+        (_flipped_data_byte, "checksum"),
+    ],
 )
-def test_corrupt_file_is_moved_aside_and_rebuilt(tmp_path, damage):
+def test_corrupt_file_is_moved_aside_and_rebuilt(tmp_path, damage, reason):
     cache.get_or_build(tmp_path, KEY1, Counter())
     path = tmp_path / f"{KEY1}.h5"
     damage(path)
     bad_bytes = path.read_bytes()
-    with pytest.raises(CacheCorrupt):
+    with pytest.raises(CacheCorrupt, match=reason):
         cache.load_entry(path)
 
     build, warnings = Counter(), []
