@@ -127,6 +127,9 @@ class Partition:
         In original θ units.
     chebyshev_radius : ndarray, shape (n_regions,)
         In scaled units (θ̃ in [-1, 1]): the number compared with ``tol``.
+    bbox : ndarray, shape (n_regions, 2, ntheta)
+        An axis-aligned box containing each region (``bbox[i, 0]`` lower corner, ``[i, 1]``
+        upper), original units, slightly padded; used by the point-location tree.
     stats : dict
         ``lps`` (feasibility/least-distance/LP solves), ``qps``, ``candidates`` (active sets
         examined), ``pruned_pairs``, ``licq_failures``, ``thin`` (non-empty candidates thinner
@@ -149,6 +152,7 @@ class Partition:
     active: np.ndarray
     chebyshev_centre: np.ndarray
     chebyshev_radius: np.ndarray
+    bbox: np.ndarray
     stats: dict
     H: np.ndarray
     F: np.ndarray
@@ -196,19 +200,10 @@ class Partition:
             z[ok] = np.einsum("nij,nj->ni", self.law_F[idx[ok]], th2[ok]) + self.law_g[idx[ok]]
         return z[0] if single else z
 
-    def bounding_boxes(self):
-        """Axis-aligned bounding box of every region (original units), shape (n_regions, 2, nθ).
-
-        Computed on first use (2·nθ small LPs per region) and cached.
-        """
-        if "bbox" not in self._cache:
-            self._cache["bbox"] = _bounding_boxes(self)
-        return self._cache["bbox"]
-
     def search_tree(self):
         """The k-d tree over region bounding boxes used by :meth:`locate` (built on first use)."""
         if "tree" not in self._cache:
-            bb = self.bounding_boxes()
+            bb = self.bbox
             hw = 0.5 * (self.upper - self.lower)
             pad = 2.0 * self.tol * hw  # the location tolerance, in original units, and margin
             self._cache["tree"] = _regions.SearchTree.build(
@@ -229,7 +224,7 @@ class Partition:
             "tol": float(self.tol),
         }
         for name in (
-            "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius "
+            "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius bbox "
             "H F G W S c"
         ).split():
             out[name] = np.asarray(getattr(self, name))
@@ -244,7 +239,7 @@ class Partition:
         arr = {
             name: np.asarray(d[name])
             for name in (
-                "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius "
+                "lower upper A b offsets law_F law_g active chebyshev_centre chebyshev_radius bbox "
                 "H F G W S c"
             ).split()
         }
@@ -292,6 +287,8 @@ class _Normalised:
     HinvF: np.ndarray  # (nz, nθ)  H^{-1} F  (original θ)
     Hinvc: np.ndarray  # (nz,)
     infeasible: bool  # a parameter-only row fails on the whole box
+    ED: np.ndarray  # (m, nθ+1) = [E | d]: constraint i holds iff M_i v ≤ ED_i · [θ̃; 1]
+    TD: np.ndarray  # (p, nθ+1) = [-T | t]: parameter row holds iff TD_i · [θ̃; 1] ≥ 0
 
 
 def _normalise(H, F, G, W, S, c, lower, upper):
@@ -355,6 +352,8 @@ def _normalise(H, F, G, W, S, c, lower, upper):
         HinvF=HinvF,
         Hinvc=Hinvc,
         infeasible=infeasible,
+        ED=np.hstack([Ek, dk[:, None]]),
+        TD=np.hstack([-T, t[:, None]]),
     )
 
 
@@ -442,18 +441,19 @@ def _chebyshev(R, r, n, counter):
 
 
 def _licq_factor(nrm, act):
-    """Cholesky factor of M_A M_Aᵀ, or None when LICQ fails."""
-    K = nrm.MM[np.ix_(act, act)]
+    """(M_A M_Aᵀ)⁻¹, or None when LICQ fails (a Cholesky diagonal below ``_LICQ_TOL``)."""
+    K = nrm.MM[act][:, act]
     try:
         Lk = np.linalg.cholesky(K)
     except np.linalg.LinAlgError:
         return None
     if np.min(np.diag(Lk)) < _LICQ_TOL:
         return None
-    return Lk
+    Li = np.linalg.inv(Lk)
+    return Li.T @ Li
 
 
-def _region_rows(nrm, act, Lk):
+def _region_rows(nrm, act, Kinv):
     """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
 
     Rows: λ_A(θ̃) ≥ 0 for the active constraints (first ``len(act)`` rows), the slacks of the
@@ -471,59 +471,57 @@ def _region_rows(nrm, act, Lk):
     explored, never kept).
     """
     m = nrm.M.shape[0]
-    mask = np.ones(m, dtype=bool)
-    act = np.asarray(act, dtype=np.int64)
-    mask[act] = False
-    inact = np.flatnonzero(mask)
     na = len(act)
+    n1 = nrm.E.shape[1] + 1
     if na:
-        # λ = -K⁻¹(d_A + E_A θ̃) ≥ 0  <=>  K⁻¹E_A θ̃ ≤ -K⁻¹d_A.
-        KiE = sla.cho_solve((Lk, True), nrm.E[act])
-        Kid = sla.cho_solve((Lk, True), nrm.d[act])
-        # P = MM[I, A] K⁻¹; slack_I = d_I + E_I θ̃ - P(d_A + E_A θ̃) ≥ 0.
-        MIA = nrm.MM[np.ix_(inact, act)]
-        Rs = -(nrm.E[inact] - MIA @ KiE)
-        rs = nrm.d[inact] - MIA @ Kid
-        R = np.vstack([KiE, Rs, nrm.T])
-        r = np.concatenate([-Kid, rs, nrm.t])
+        act = np.asarray(act, dtype=np.int64)
+        mask = np.ones(m, dtype=bool)
+        mask[act] = False
+        inact = np.flatnonzero(mask)
+        # Affine data [E | d] of λ_A = -K⁻¹(d_A + E_A θ̃) and of the slacks
+        # d_I + E_I θ̃ - P(d_A + E_A θ̃) with P = MM[I, A] K⁻¹.
+        KiED = Kinv @ nrm.ED[act]  # (na, n+1)
+        MIA = nrm.MM[act].T[inact]  # (m - na, na)
+        SL = nrm.ED[inact] - MIA @ KiED
+        X = np.concatenate([-KiED, SL, nrm.TD])  # rows: value(θ̃) = X[:, :n] θ̃ + X[:, n] ≥ 0
     else:
+        inact = np.arange(m)
         MIA = np.zeros((m, 0))
-        R = np.vstack([-nrm.E, nrm.T])
-        r = np.concatenate([nrm.d, nrm.t])
-    norms = np.linalg.norm(R, axis=1)
+        X = np.concatenate([nrm.ED, nrm.TD])
+    # value ≥ 0  <=>  -X[:, :n] θ̃ ≤ X[:, n].
+    R = -X[:, : n1 - 1]
+    r = X[:, n1 - 1]
+    norms = np.sqrt(np.einsum("ij,ij->i", R, R))
     const = norms <= _ZERO_ROW * np.maximum(1.0, np.abs(r))
     status = "ok"
     if const.any():
-        rc = r[const]
-        if np.any(rc < -_ZERO_CONST):
+        if np.any(r[const] < -_ZERO_CONST):
             return None, None, "empty"
         for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
-            if pos >= na + len(inact):
+            if pos >= m:
                 continue  # parameter-only rows never vanish (zero ones were removed)
-            if not _lex_positive(nrm, act, inact, Lk, MIA, pos):
+            if not _lex_positive(act, inact, Kinv, MIA, pos):
                 status = "lex"
                 break
-    keep = ~const
-    R = R[keep] / norms[keep, None]
-    r = r[keep] / norms[keep]
-    return R, r, status
+        keep = ~const
+        R, r, norms = R[keep], r[keep], norms[keep]
+    inv = 1.0 / norms
+    return R * inv[:, None], r * inv, status
 
 
-def _lex_positive(nrm, act, inact, Lk, MIA, pos):
+def _lex_positive(act, inact, Kinv, MIA, pos):
     """Sign of the perturbation term of a vanishing row (see :func:`_region_rows`)."""
     na = len(act)
     if pos < na:
         # λ_i = -[K⁻¹]_i (d_A + δ_A + ...): coefficients on δ at the active indices.
-        e = np.zeros(na)
-        e[pos] = 1.0
-        coef = -sla.cho_solve((Lk, True), e)
-        idx = act
+        coef = -Kinv[pos]
+        idx = np.asarray(act)
     else:
         j = inact[pos - na]
         # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MIA_j K⁻¹.
-        pj = sla.cho_solve((Lk, True), MIA[pos - na]) if na else np.zeros(0)
+        pj = MIA[pos - na] @ Kinv if na else np.zeros(0)
         coef = np.concatenate([[1.0], -pj])
-        idx = np.concatenate([[j], act])
+        idx = np.concatenate([[j], np.asarray(act, dtype=np.int64)])
     order = np.argsort(idx)
     for cf in coef[order]:
         if abs(cf) > 1e-9:
@@ -751,14 +749,6 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                     queue.append(sup)
 
 
-def _kept_locate(nrm, kept_rows, theta_s, tol):
-    """Which sample points (scaled) lie in no kept region (within tol)."""
-    inside = np.zeros(theta_s.shape[0], dtype=bool)
-    for R, r in kept_rows:
-        inside |= np.all(r[:, None] - R @ theta_s.T >= -tol, axis=0)
-    return ~inside
-
-
 # --------------------------------------------------------------------------------------------
 # Public entry point
 # --------------------------------------------------------------------------------------------
@@ -917,6 +907,7 @@ def _solve(
         "thin": 0,
         "repairs": 0,
         "lex": 0,
+        "unresolved": 0,
     }
     stats_extra = {}
     if nrm.infeasible:
@@ -930,39 +921,41 @@ def _solve(
         act0, _ = _initial_active_set(nrm, counter)
         seeds = [] if act0 is None else [act0]
     t_explore = time.perf_counter()
+    fin = _Finalised(n)
+    t_fin = 0.0
     if seeds:
         _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state)
+        t1 = time.perf_counter()
+        _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter)
+        t_fin += time.perf_counter() - t1
         # Repair check: random parameters that no kept region contains get a QP solve.
-        if repair_samples:
-            rng = np.random.default_rng(seed)
-            samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
-            for _ in range(10):
-                kept_rows = [
-                    _region_rows(nrm, act, _licq_factor(nrm, act) if act else None)[:2]
-                    for _, act, _ in state["kept"]
-                ]
-                miss = np.flatnonzero(_kept_locate(nrm, kept_rows, samples, tol))
-                new_seeds = []
-                for k in miss:
-                    if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
-                        continue  # violates a parameter-only constraint: infeasible
-                    act, _ = _initial_active_set(nrm, counter, samples[k])
-                    if act is None:
-                        continue  # infeasible parameter: correctly outside every region
-                    mask = sum(1 << i for i in act)
-                    if mask not in state["visited"]:
-                        new_seeds.append(act)
-                    else:
-                        state.setdefault("unresolved", 0)
-                        state["unresolved"] += 1
-                if not new_seeds:
-                    break
-                state["repairs"] += len(new_seeds)
-                _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, new_seeds, state)
-    stats_extra["explore_seconds"] = time.perf_counter() - t_explore
-    t_final = time.perf_counter()
-    part = _finalise(nrm, H, F, G, W, S, c, lower, upper, tol, state, counter)
-    stats_extra["finalise_seconds"] = time.perf_counter() - t_final
+        rng = np.random.default_rng(seed)
+        samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
+        for _ in range(10 if repair_samples else 0):
+            Rs, rs, offs = fin.stacked()
+            miss = np.flatnonzero(_regions.locate_all(Rs, rs, offs, samples, tol) < 0)
+            new_seeds = []
+            for k in miss:
+                if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
+                    continue  # violates a parameter-only constraint: infeasible
+                act, _ = _initial_active_set(nrm, counter, samples[k])
+                if act is None:
+                    continue  # infeasible parameter: correctly outside every region
+                mask = sum(1 << i for i in act)
+                if mask not in state["visited"]:
+                    new_seeds.append(act)
+                else:
+                    state["unresolved"] += 1
+            if not new_seeds:
+                break
+            state["repairs"] += len(new_seeds)
+            _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, new_seeds, state)
+            t1 = time.perf_counter()
+            _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter)
+            t_fin += time.perf_counter() - t1
+    stats_extra["explore_seconds"] = time.perf_counter() - t_explore - t_fin
+    stats_extra["finalise_seconds"] = t_fin
+    part = fin.partition(nrm, H, F, G, W, S, c, lower, upper, tol)
     stats = {
         "lps": counter.lps,
         "qps": counter.qps,
@@ -972,7 +965,7 @@ def _solve(
         "thin": state["thin"],
         "lex_rejected": state["lex"],
         "repairs": state["repairs"],
-        "unresolved": state.get("unresolved", 0),
+        "unresolved": state["unresolved"],
         "constraints_used": m,
         **stats_extra,
         "build_seconds": time.perf_counter() - t0,
@@ -982,45 +975,90 @@ def _solve(
     return Partition(**{**part, "stats": stats})
 
 
-def _minimal_rows(R, r, n, counter, rng=None):
-    """Non-redundant rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows, box rows included).
+def _lp_min(R, r, f, n, counter):
+    """min f·θ̃ over {R θ̃ ≤ r} (bounded; unit rows) by daqp's proximal LP mode: (x, ok)."""
+    counter.lps += 1
+    k = R.shape[0]
+    x, _, flag, _ = daqp.solve(
+        _ZEROS2[n],
+        f,
+        R,
+        r,
+        np.full(k, -_INF),
+        np.zeros(k, dtype=np.int32),
+        eps_prox=1e-2,
+        primal_tol=_DAQP_PRIMAL_TOL,
+    )
+    return x, flag == 1
 
-    1. Rows that hold on the whole box (min over the box of r - Rθ̃ = r - ‖R‖₁ ≥ 0) are dropped.
-    2. The Chebyshev ball of what is left (one LP) gives an interior point; rays from it in
-       random directions certify the rows they hit first as facets (vectorised, no solve).
-    3. Each remaining row i is a facet iff {R_j θ̃ ≤ r_j (j ≠ i), R_i θ̃ ≥ r_i + 1e-9} is
-       non-empty: one least-distance problem.
 
-    Returns (R_min, r_min, chebyshev centre (scaled), chebyshev radius (scaled)).
+_ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
+
+
+def _minimal_rows(R, r, n, counter, rng):
+    """Non-redundant rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows), Chebyshev ball and box.
+
+    1. Rows that hold on the whole box (r - ‖R‖₁ ≥ 0) are dropped (vectorised).
+    2. One LP gives the Chebyshev ball (redundant rows do not change it).
+    3. Rays from its centre in random directions certify the rows they hit first as facets
+       (vectorised, no solve).
+    4. Each row still undecided is a facet iff {R_j θ̃ ≤ r_j (j ≠ i), R_i θ̃ ≥ r_i + 1e-9} is
+       non-empty: one least-distance problem each, on one set of arrays whose bounds are
+       switched in place (two-sided rows: no matrix is rebuilt). A redundant row is switched
+       off for the later tests (dropping a redundant row does not change the polytope).
+    5. The bounding box of the result (2·nθ small LPs).
+
+    Returns (R_min, r_min, centre (n,), radius, bbox (2, n)), all in scaled units.
     """
     need = r - np.abs(R).sum(axis=1) < 0
-    Rn = np.vstack([R[need], np.eye(n), -np.eye(n)])
+    eye = np.eye(n)
+    Rn = np.vstack([R[need], eye, -eye])
     rn = np.concatenate([r[need], np.ones(2 * n)])
-    cc, rad = _chebyshev(Rn, rn, n, counter)
     k = len(rn)
-    facet = np.zeros(k, dtype=bool)
-    if rng is None:
-        rng = np.random.default_rng(12345)
-    U = rng.standard_normal((n, 8 * n + 16))
-    slack = rn - Rn @ cc  # ≥ rad > 0
-    speed = Rn @ U  # (k, rays)
+    cc, rad = _chebyshev(Rn, rn, n, counter)
+    U = rng.standard_normal((n, 64 * n))
+    slack = np.maximum(rn - Rn @ cc, 0.0)
+    speed = Rn @ U
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(speed > 1e-12, slack[:, None] / speed, np.inf)
-    order = np.argsort(t, axis=0)
-    t_sorted = np.take_along_axis(t, order[:2], axis=0)
-    clear = t_sorted[1] - t_sorted[0] > 1e-9 * (1.0 + t_sorted[0])
-    facet[order[0, clear & np.isfinite(t_sorted[0])]] = True
+    part2 = np.argpartition(t, 1, axis=0)[:2]
+    t2 = np.take_along_axis(t, part2, axis=0)
+    first = np.where(t2[0] <= t2[1], part2[0], part2[1])
+    tmin, tnext = np.minimum(t2[0], t2[1]), np.maximum(t2[0], t2[1])
+    clear = (tnext - tmin > 1e-9 * (1.0 + tmin)) & np.isfinite(tmin)
     alive = np.ones(k, dtype=bool)
+    facet = np.zeros(k, dtype=bool)
+    facet[first[clear]] = True
+    bu = rn.copy()
+    bl = np.full(k, -_INF)
+    sense = np.zeros(k, dtype=np.int32)
+    H0, f0 = _EYE[n], _ZEROS[n]
     for i in np.flatnonzero(~facet):
-        alive[i] = False
-        Rt = np.vstack([Rn[alive], -Rn[i : i + 1]])
-        rt = np.concatenate([rn[alive], [-(rn[i] + 1e-9)]])
-        ok, _ = _ldp_feasible(Rt, rt, 0.0, n, counter, box=False)
-        # A facet stays; a redundant row leaves the later tests too (dropping a redundant row
-        # does not change the polytope).
-        alive[i] = ok
-    keep = alive
-    return Rn[keep], rn[keep], cc, rad
+        bu[i] = _INF
+        bl[i] = rn[i] + 1e-9
+        counter.lps += 1
+        _, _, flag, _ = daqp.solve(H0, f0, Rn, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+        bl[i] = -_INF
+        if flag == 1:
+            bu[i] = rn[i]  # a facet: restore
+        else:
+            alive[i] = False  # redundant: stays switched off
+    Rm, rm = Rn[alive], rn[alive]
+    return Rm, rm, cc, rad, _bbox(Rm, rm, n, counter)
+
+
+def _bbox(R, r, n, counter):
+    """Bounding box (2, n) of {R θ̃ ≤ r} (bounded), slightly padded outwards."""
+    out = np.zeros((2, n))
+    for j in range(n):
+        f = np.zeros(n)
+        f[j] = 1.0
+        x, ok = _lp_min(R, r, f, n, counter)
+        out[0, j] = x[j] if ok else -1.0
+        x, ok = _lp_min(R, r, -f, n, counter)
+        out[1, j] = x[j] if ok else 1.0
+    # Pad against the LP's last digits (an outer box is all that is needed).
+    return np.clip(out + np.array([[-1e-7], [1e-7]]), -1.0, 1.0)
 
 
 def _affine_law(H, F, G, W, S, c, rows):
@@ -1067,85 +1105,79 @@ def _affine_law(H, F, G, W, S, c, rows):
     return z[:, :-1], z[:, -1]
 
 
-def _finalise(nrm, H, F, G, W, S, c, lower, upper, tol, state, counter):
-    """Redundancy removal, Chebyshev balls, laws and active sets of the kept regions."""
-    nz, n = H.shape[0], lower.shape[0]
-    m_orig = G.shape[0]
+class _Finalised:
+    """Kept regions after clean-up, accumulated in discovery order (scaled coordinates)."""
+
+    def __init__(self, n):
+        self.n = n
+        self.done = 0  # number of state["kept"] entries processed
+        self.R, self.r, self.acts, self.bbox, self.cheb = [], [], [], [], []
+        self.laws = []
+
+    def stacked(self):
+        offs = np.zeros(len(self.r) + 1, dtype=np.int64)
+        offs[1:] = np.cumsum([len(x) for x in self.r])
+        if not self.r:
+            return np.zeros((0, self.n)), np.zeros(0), offs
+        return np.vstack(self.R), np.concatenate(self.r), offs
+
+    def partition(self, nrm, H, F, G, W, S, c, lower, upper, tol):
+        n = self.n
+        nz = H.shape[0]
+        nr = len(self.r)
+        ctr, hw = nrm.centre, nrm.halfwidth
+        Rs, rs, offs = self.stacked()
+        # Back to original units: R θ̃ ≤ r with θ̃ = (θ - ctr)/hw; the slack is unchanged.
+        A = Rs / hw[None, :]
+        b = rs + A @ ctr
+        m_orig = G.shape[0]
+        active = np.zeros((nr, m_orig), dtype=bool)
+        for k, act in enumerate(self.acts):
+            kept_active = np.zeros(len(nrm.rows) + 1, dtype=bool)
+            kept_active[act] = True
+            active[k] = kept_active[nrm.twin]  # twin == -1 picks the last (False) entry
+        law_F = np.array([lf for lf, _ in self.laws]).reshape(nr, nz, n)
+        law_g = np.array([lg for _, lg in self.laws]).reshape(nr, nz)
+        cc = np.array([x for x, _ in self.cheb]).reshape(nr, n)
+        bb = np.array(self.bbox).reshape(nr, 2, n)
+        return dict(
+            n_regions=nr,
+            nz=nz,
+            ntheta=n,
+            lower=lower,
+            upper=upper,
+            tol=float(tol),
+            A=A,
+            b=b,
+            offsets=offs,
+            law_F=law_F,
+            law_g=law_g,
+            active=active,
+            chebyshev_centre=ctr + hw * cc,
+            chebyshev_radius=np.array([rad for _, rad in self.cheb], dtype=float),
+            bbox=ctr + hw * bb,
+            H=H,
+            F=F,
+            G=G,
+            W=W,
+            S=S,
+            c=c,
+        )
+
+
+def _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter):
+    """Redundancy removal, bounding box, Chebyshev ball and law of the newly kept regions."""
+    n = fin.n
+    rng = np.random.default_rng(12345)
     kept = state["kept"]
-    nr = len(kept)
-    ctr, hw = nrm.centre, nrm.halfwidth
-    A_list, b_list = [], []
-    offsets = np.zeros(nr + 1, dtype=np.int64)
-    law_F = np.zeros((nr, nz, n))
-    law_g = np.zeros((nr, nz))
-    active = np.zeros((nr, m_orig), dtype=bool)
-    cheb_c = np.zeros((nr, n))
-    cheb_r = np.zeros(nr)
-    for k, (_, act, _) in enumerate(kept):
+    for _, act, _ in kept[fin.done :]:
         Lk = _licq_factor(nrm, act) if act else None
         R, r, _ = _region_rows(nrm, act, Lk)
-        Rn, rn, cc, rad = _minimal_rows(R, r, n, counter)
-        cheb_c[k] = ctr + hw * cc
-        cheb_r[k] = rad
-        # Back to original units: R θ̃ ≤ r with θ̃ = (θ - ctr)/hw.
-        A_list.append(Rn / hw[None, :])
-        b_list.append(rn + (Rn / hw[None, :]) @ ctr)
-        offsets[k + 1] = offsets[k] + len(rn)
-        law_F[k], law_g[k] = _affine_law(H, F, G, W, S, c, nrm.rows[act])
-        kept_active = np.zeros(len(nrm.rows) + 1, dtype=bool)
-        kept_active[act] = True
-        active[k] = kept_active[nrm.twin]  # twin == -1 picks the last (False) entry
-    A = np.vstack(A_list) if A_list else np.zeros((0, n))
-    b = np.concatenate(b_list) if b_list else np.zeros(0)
-    return dict(
-        n_regions=nr,
-        nz=nz,
-        ntheta=n,
-        lower=lower,
-        upper=upper,
-        tol=float(tol),
-        A=A,
-        b=b,
-        offsets=offsets,
-        law_F=law_F,
-        law_g=law_g,
-        active=active,
-        chebyshev_centre=cheb_c,
-        chebyshev_radius=cheb_r,
-        H=H,
-        F=F,
-        G=G,
-        W=W,
-        S=S,
-        c=c,
-    )
-
-
-def _bounding_boxes(part):
-    """Bounding box of every region by 2·nθ LPs each (daqp), in original units."""
-    n = part.ntheta
-    out = np.zeros((part.n_regions, 2, n))
-    counter = _Counter()
-    with threadpool_limits(limits=1):
-        for i in range(part.n_regions):
-            Ai = part.A[part.offsets[i] : part.offsets[i + 1]]
-            bi = part.b[part.offsets[i] : part.offsets[i + 1]]
-            for k in range(n):
-                for sgn, col in ((-1.0, 0), (1.0, 1)):
-                    f = np.zeros(n)
-                    f[k] = -sgn  # minimise -sgn θ_k
-                    x, _, flag, _ = daqp.solve(
-                        np.zeros((n, n)),
-                        f,
-                        Ai,
-                        bi,
-                        np.full(len(bi), -_INF),
-                        np.zeros(len(bi), dtype=np.int32),
-                        eps_prox=1e-2,
-                    )
-                    counter.lps += 1
-                    if flag == 1:
-                        out[i, col, k] = x[k]
-                    else:
-                        out[i, col, k] = part.lower[k] if col == 0 else part.upper[k]
-    return out
+        Rm, rm, cc, rad, bbox = _minimal_rows(R, r, n, counter, rng)
+        fin.R.append(Rm)
+        fin.r.append(rm)
+        fin.acts.append(act)
+        fin.bbox.append(bbox)
+        fin.cheb.append((cc, rad))
+        fin.laws.append(_affine_law(H, F, G, W, S, c, nrm.rows[act]))
+    fin.done = len(kept)
