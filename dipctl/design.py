@@ -1,0 +1,244 @@
+"""Controller design from a scenario: the linear model, the LQR and the condensed MPC problem.
+
+Everything a controller needs that can be computed offline lives here, as plain functions of a
+:class:`~dipctl.scenario.Scenario` returning frozen dataclasses. The online MPC and the explicit MPC
+both take their quadratic program from :func:`mpc_problem`, so they always solve the same problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import control
+import numpy as np
+
+from dipctl import plant
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """The plant linearised at the upright equilibrium and sampled with a zero-order hold.
+
+    Attributes
+    ----------
+    Ac, Bc : ndarray, shapes (6, 6) and (6, 1)
+        Continuous-time model ``xdot = Ac x + Bc u`` (SI units, u the cart force in N).
+    A, B : ndarray, shapes (6, 6) and (6, 1)
+        Discrete-time model ``x[k+1] = A x[k] + B u[k]``.
+    Ts : float
+        Sample time in s.
+    """
+
+    Ac: np.ndarray
+    Bc: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    Ts: float
+
+
+@dataclass(frozen=True)
+class LQRDesign:
+    """Discrete-time LQR: ``u = -K x`` minimising ``sum x'Qx + u'Ru``.
+
+    Attributes
+    ----------
+    K : ndarray, shape (1, 6)
+        State-feedback gain (``u = -K x``).
+    P : ndarray, shape (6, 6)
+        Stabilising solution of the DARE; the MPC's terminal weight.
+    closed_loop_poles : ndarray, shape (6,)
+        Eigenvalues of ``A - B K`` (all inside the unit circle).
+    """
+
+    K: np.ndarray
+    P: np.ndarray
+    closed_loop_poles: np.ndarray
+
+
+def linear_model(scenario) -> LinearModel:
+    """Linearise the scenario's plant at the upright equilibrium and discretise it (ZOH)."""
+    params = scenario.plant_parameters()
+    Ac, Bc = plant.linearize(params)
+    A, B = plant.discretize(Ac, Bc, scenario.sample_time)
+    return LinearModel(Ac=Ac, Bc=Bc, A=A, B=B, Ts=float(scenario.sample_time))
+
+
+def lqr_design(scenario, model: LinearModel | None = None) -> LQRDesign:
+    """Solve the DARE for the scenario's Q and R (python-control's ``dlqr``)."""
+    model = model or linear_model(scenario)
+    Q, R = scenario.weight_matrices()
+    K, P, poles = control.dlqr(model.A, model.B, Q, R)
+    return LQRDesign(K=np.asarray(K, float), P=np.asarray(P, float),
+                     closed_loop_poles=np.asarray(poles))
+
+
+def lqr_gain(scenario) -> np.ndarray:
+    """The LQR gain ``K`` of shape (1, 6), for ``u = -K x``."""
+    return lqr_design(scenario).K
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """The MPC problem of a scenario as a multi-parametric QP in the current state x.
+
+    .. math::
+
+        \\min_z \\tfrac12 z^T H z + (F x + c)^T z \\quad \\text{s.t.}\\quad G z \\le W + S x
+
+    ``z = [u_0, ..., u_{Nu-1}]`` (plus one slack ``eps >= 0`` when the cart bound is soft). The cost
+    is ``sum_{k<N} x_k'Qx_k + u_k'Ru_k + x_N'Px_N`` (+ ``rho*eps + eps**2`` when soft) condensed
+    over the prediction; the constant term in x is dropped.
+
+    Attributes
+    ----------
+    H : ndarray (nz, nz)
+    F : ndarray (nz, 6)
+    c : ndarray (nz,)
+    G : ndarray (m, nz)
+    W : ndarray (m,)
+    S : ndarray (m, 6)
+    lower, upper : ndarray (6,)
+        The state box over which the explicit solution is computed.
+    row_labels : tuple of str, length m
+        What each constraint row is, e.g. ``"u[0] <= 12"`` or ``"cart[5] >= -0.5"``.
+    n_moves : int
+        Nu, the number of free input moves (the first ``n_moves`` entries of z).
+    lqr : LQRDesign
+    model : LinearModel
+    """
+
+    H: np.ndarray
+    F: np.ndarray
+    c: np.ndarray
+    G: np.ndarray
+    W: np.ndarray
+    S: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    row_labels: tuple[str, ...]
+    n_moves: int
+    lqr: LQRDesign
+    model: LinearModel
+
+    @property
+    def nz(self) -> int:
+        return self.H.shape[0]
+
+    @property
+    def n_constraints(self) -> int:
+        return self.G.shape[0]
+
+
+def prediction_matrices(A, B, K, N: int, Nu: int, tail: str):
+    """Express predicted states and inputs as affine functions of the state and the free moves.
+
+    Parameters
+    ----------
+    A, B : ndarray (6, 6), (6, 1)
+    K : ndarray (1, 6)
+        LQR gain, used by the ``lqr`` tail (``u_k = -K x_k`` for k >= Nu).
+    N, Nu : int
+        Prediction and control horizons.
+    tail : {"hold", "zero", "lqr"}
+        What the inputs after the control horizon are.
+
+    Returns
+    -------
+    Px : ndarray (N+1, 6, 6) and Pu : ndarray (N+1, 6, Nu)
+        ``x_k = Px[k] x + Pu[k] U``.
+    Qx : ndarray (N, 1, 6) and Qu : ndarray (N, 1, Nu)
+        ``u_k = Qx[k] x + Qu[k] U``.
+    """
+    n = A.shape[0]
+    Px = np.zeros((N + 1, n, n))
+    Pu = np.zeros((N + 1, n, Nu))
+    Qx = np.zeros((N, 1, n))
+    Qu = np.zeros((N, 1, Nu))
+    Px[0] = np.eye(n)
+    for k in range(N):
+        if k < Nu:
+            Qu[k, 0, k] = 1.0
+        elif tail == "hold":
+            Qu[k, 0, Nu - 1] = 1.0
+        elif tail == "lqr":
+            Qx[k] = -K @ Px[k]
+            Qu[k] = -K @ Pu[k]
+        elif tail != "zero":
+            raise ValueError(f"unknown tail convention {tail!r}")
+        Px[k + 1] = A @ Px[k] + B @ Qx[k]
+        Pu[k + 1] = A @ Pu[k] + B @ Qu[k]
+    return Px, Pu, Qx, Qu
+
+
+def mpc_problem(scenario, model: LinearModel | None = None) -> MPCProblem:
+    """Build the condensed MPC QP of a scenario (one builder for the online and explicit MPC).
+
+    Constraints, in this row order: input bounds on the free moves (upper then lower, per move);
+    input bounds on the tail inputs k = Nu..N-1 when ``tail_input_bounds`` is set and the tail is
+    ``lqr`` (for ``hold`` they repeat the last move's bounds and for ``zero`` they are trivial, so
+    they are not added); cart-position bounds on the predicted states k = 1..K (K =
+    ``cart_bound_steps`` or N), upper then lower per step; with a soft cart bound, ``eps >= 0``.
+    """
+    model = model or linear_model(scenario)
+    lqr = lqr_design(scenario, model)
+    Q, R = scenario.weight_matrices()
+    mpc = scenario.mpc
+    N, Nu, tail = mpc.horizon, mpc.control_horizon, mpc.tail
+    Px, Pu, Qx, Qu = prediction_matrices(model.A, model.B, lqr.K, N, Nu, tail)
+
+    # Cost: sum_k (Px x + Pu U)'Q(...) + (Qx x + Qu U)'R(...) + terminal; 1/2 z'Hz => factor 2.
+    H = 2.0 * (np.einsum("kia,ij,kjb->ab", Pu[:N], Q, Pu[:N])
+               + np.einsum("kia,ij,kjb->ab", Qu, R, Qu)
+               + Pu[N].T @ lqr.P @ Pu[N])
+    F = 2.0 * (np.einsum("kia,ij,kjb->ab", Pu[:N], Q, Px[:N])
+               + np.einsum("kia,ij,kjb->ab", Qu, R, Qx)
+               + Pu[N].T @ lqr.P @ Px[N])
+    H = 0.5 * (H + H.T)
+
+    rows_G, rows_W, rows_S, labels = [], [], [], []
+
+    def add(g, w, s, label):
+        rows_G.append(np.asarray(g, float).ravel())
+        rows_W.append(float(w))
+        rows_S.append(np.asarray(s, float).ravel())
+        labels.append(label)
+
+    u_lo, u_hi = scenario.input_bounds()
+    zero_x = np.zeros(6)
+    for k in range(Nu):
+        e = np.eye(Nu)[k]
+        add(e, u_hi, zero_x, f"u[{k}] <= {u_hi:g}")
+        add(-e, -u_lo, zero_x, f"u[{k}] >= {u_lo:g}")
+    if mpc.tail_input_bounds and tail == "lqr":
+        for k in range(Nu, N):
+            add(Qu[k, 0], u_hi, -Qx[k, 0], f"u[{k}] <= {u_hi:g}")
+            add(-Qu[k, 0], -u_lo, Qx[k, 0], f"u[{k}] >= {u_lo:g}")
+    if mpc.cart_bounds is not None:
+        c_lo, c_hi = mpc.cart_bounds
+        steps = mpc.cart_bound_steps or N
+        for k in range(1, steps + 1):
+            add(Pu[k, 0], c_hi, -Px[k, 0], f"cart[{k}] <= {c_hi:g}")
+            add(-Pu[k, 0], -c_lo, Px[k, 0], f"cart[{k}] >= {c_lo:g}")
+
+    G = np.array(rows_G).reshape(-1, Nu)
+    W = np.array(rows_W)
+    S = np.array(rows_S).reshape(-1, 6)
+    c = np.zeros(Nu)
+    soft = mpc.cart_bounds is not None and mpc.cart_constraint == "soft"
+    if soft:
+        # One slack shared by every cart row: cart rows get -eps, plus eps >= 0. The linear
+        # penalty rho*eps is exact (the law equals the hard one wherever that is feasible) when
+        # rho exceeds the sum of the cart rows' multipliers; eps**2 keeps H positive definite.
+        is_cart = np.array([lab.startswith("cart[") for lab in labels])
+        G = np.hstack([G, -is_cart[:, None].astype(float)])
+        G = np.vstack([G, np.r_[np.zeros(Nu), -1.0]])
+        W = np.r_[W, 0.0]
+        S = np.vstack([S, zero_x])
+        labels.append("eps >= 0")
+        H = np.block([[H, np.zeros((Nu, 1))], [np.zeros((1, Nu)), np.full((1, 1), 2.0)]])
+        F = np.vstack([F, np.zeros((1, 6))])
+        c = np.r_[c, float(mpc.soft_penalty)]
+
+    lower, upper = scenario.box_bounds()
+    return MPCProblem(H=H, F=F, c=c, G=G, W=W, S=S, lower=lower, upper=upper,
+                      row_labels=tuple(labels), n_moves=Nu, lqr=lqr, model=model)

@@ -1,0 +1,221 @@
+"""Accurate online solution of the MPC quadratic program at one state.
+
+The study's condensed Hessian has a condition number of about 5e9 (N = 150, Nu = 3, hold), and
+generic solvers at default settings return inputs that are visibly wrong on it (see
+``docs/model.md`` and the reference notes). So the QP is first rewritten in coordinates where it is
+perfectly conditioned, then solved, then *polished*:
+
+1. With the Cholesky factor ``H = L L'`` and ``v = L'z + L^{-1}(Fx + c)`` the problem becomes the
+   least-distance problem ``min 1/2 |v|^2  s.t.  M v <= b(x)`` with ``M = G L^{-T}``; each row of
+   M is normalised to unit length (the identity Hessian cannot be better conditioned).
+2. proxsuite (dense, ``eps_abs`` 1e-10, ``eps_rel`` 0) solves it; where proxsuite does not
+   converge, daqp (a dual active-set method, exact on these small problems) is used instead.
+3. The active set read off the multipliers defines an equality-constrained problem solved exactly
+   (a small Cholesky); it is accepted when it is primal and dual feasible to 1e-9, which gives the
+   solution to machine precision rather than to the iterative solver's tolerance.
+
+Every solve reports its KKT residual, so a caller (``dipctl verify``, the ``mpc`` controller) can
+say how far it trusts the reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+import proxsuite
+import scipy.linalg as sla
+
+#: Feasibility/optimality tolerance of an accepted solution, in the normalised coordinates.
+ACCEPT_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """One solve of ``min 1/2 z'Hz + (Fx + c)'z  s.t.  Gz <= W + Sx``.
+
+    Attributes
+    ----------
+    z : ndarray (nz,)
+        The optimiser (NaN where ``status`` is not ``"solved"``).
+    multipliers : ndarray (m,)
+        Lagrange multipliers of the rows of G, in the original scaling.
+    active : ndarray (m,) of bool
+        Rows with a positive multiplier or zero slack (to ``ACCEPT_TOL``).
+    kkt_residual : float
+        Max of the stationarity, primal, dual and complementarity residuals, relative to the
+        problem's scale (normalised coordinates).
+    solver : str
+        ``"proxsuite+polish"``, ``"proxsuite"``, ``"daqp+polish"``, ``"daqp"`` or ``"none"``.
+    status : str
+        ``"solved"``, ``"infeasible"`` or ``"failed"``.
+    """
+
+    z: np.ndarray
+    multipliers: np.ndarray
+    active: np.ndarray
+    kkt_residual: float
+    solver: str
+    status: str
+
+
+class QPSolver:
+    """Accurate solver for the parametric QP of an :class:`~dipctl.design.MPCProblem`.
+
+    Parameters
+    ----------
+    H, F, c, G, W, S : ndarray
+        ``min 1/2 z'Hz + (Fx + c)'z  s.t.  G z <= W + S x``; shapes (nz, nz), (nz, nx), (nz,),
+        (m, nz), (m,), (m, nx).
+    backend : {"proxsuite", "daqp"}
+        The iterative solver tried first; the other is the fallback.
+    """
+
+    def __init__(self, H, F, c, G, W, S, backend: str = "proxsuite"):
+        self.H, self.F, self.c = np.asarray(H, float), np.asarray(F, float), np.asarray(c, float)
+        self.G, self.W, self.S = np.asarray(G, float), np.asarray(W, float), np.asarray(S, float)
+        if backend not in ("proxsuite", "daqp"):
+            raise ValueError(f"unknown QP backend {backend!r}")
+        self.backend = backend
+        self.L = np.linalg.cholesky(self.H)
+        self.Linv = sla.solve_triangular(self.L, np.eye(self.H.shape[0]), lower=True)
+        M = self.G @ self.Linv.T
+        self.row_norm = np.linalg.norm(M, axis=1)
+        # Rows with no dependence on z only restrict the state; keep them out of the QP.
+        self.pure = self.row_norm <= 1e-12 * max(1.0, self.row_norm.max(initial=0.0))
+        self.row_norm[self.pure] = 1.0
+        self.M = M / self.row_norm[:, None]
+        self.m, self.nz = self.M.shape
+        self._prox = None
+
+    # -- the normalised problem -------------------------------------------------------------
+    def _rhs(self, x):
+        w = self.Linv @ (self.F @ x + self.c)
+        # G H^{-1} q = M_raw w, and M = M_raw / row_norm, so the normalised rhs is:
+        b = (self.W + self.S @ x) / self.row_norm + self.M @ w
+        return w, b
+
+    def _solve_proxsuite(self, b):
+        Mq, bq = self.M[~self.pure], b[~self.pure]
+        if self._prox is None or self._prox.model.n_in != Mq.shape[0]:
+            qp = proxsuite.proxqp.dense.QP(self.nz, 0, Mq.shape[0])
+            qp.settings.eps_abs = 1e-10
+            qp.settings.eps_rel = 0.0
+            # Fail fast: where proxsuite stalls (huge multipliers from nearly parallel rows),
+            # daqp takes over; a stalled proximal method can spin for seconds.
+            qp.settings.max_iter = 300
+            qp.settings.max_iter_in = 300
+            qp.settings.verbose = False
+            qp.init(np.eye(self.nz), np.zeros(self.nz), None, None, Mq,
+                    np.full(Mq.shape[0], -1e20), bq)
+            self._prox = qp
+        else:
+            self._prox.update(u=bq)
+        self._prox.solve()
+        res = self._prox.results
+        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        lam = np.zeros(self.m)
+        lam[~self.pure] = np.maximum(res.z, 0.0)
+        return ok, np.array(res.x), lam
+
+    def _solve_daqp(self, b):
+        Mq, bq = self.M[~self.pure], b[~self.pure]
+        v, _, flag, info = daqp.solve(np.eye(self.nz), np.zeros(self.nz),
+                                      np.ascontiguousarray(Mq), bq,
+                                      np.full(Mq.shape[0], -1e30),
+                                      np.zeros(Mq.shape[0], dtype=np.int32))
+        lam = np.zeros(self.m)
+        lam[~self.pure] = np.maximum(np.asarray(info["lam"]), 0.0)
+        return flag == 1, np.asarray(v), lam
+
+    def _polish(self, b, v, lam):
+        """Solve the KKT system of the active set read off (v, lam) exactly; None if it fails."""
+        slack = b - self.M @ v
+        act = ~self.pure & ((lam > ACCEPT_TOL) | (slack < ACCEPT_TOL))
+        for candidate in (act, ~self.pure & (lam > ACCEPT_TOL)):
+            idx = np.flatnonzero(candidate)
+            if idx.size == 0:
+                v_p, lam_p = np.zeros(self.nz), np.zeros(self.m)
+            else:
+                MA = self.M[idx]
+                lam_a, *_ = np.linalg.lstsq(MA @ MA.T, -b[idx], rcond=1e-13)
+                v_p = -MA.T @ lam_a
+                lam_p = np.zeros(self.m)
+                lam_p[idx] = lam_a
+            # Relative tests: with nearly parallel rows |v| and the multipliers can be ~1e4-1e7.
+            lam_scale = max(1.0, np.abs(lam_p).max(initial=0.0))
+            b_scale = max(1.0, np.abs(b).max(initial=0.0), np.abs(v_p).max(initial=0.0))
+            if (lam_p.min(initial=0.0) >= -ACCEPT_TOL * lam_scale
+                    and self._infeasibility(b, v_p) <= ACCEPT_TOL * b_scale):
+                return v_p, np.maximum(lam_p, 0.0)
+        return None
+
+    def _infeasibility(self, b, v):
+        return float(np.max(self.M[~self.pure] @ v - b[~self.pure], initial=0.0))
+
+    def kkt_residual(self, b, v, lam) -> float:
+        """Relative KKT residual of (v, lam) for the normalised problem at right-hand side b.
+
+        Stationarity ``|v + M'lam|`` relative to ``max(1, |v|, |M'lam|)``, primal infeasibility
+        relative to ``max(1, |b|, |v|)``, dual infeasibility and complementarity relative to the
+        multipliers' and slacks' scale (infinity norms). The largest of the four is returned.
+        """
+        Mtl = self.M.T @ lam
+        v_scale = max(1.0, np.abs(v).max(initial=0.0), np.abs(Mtl).max(initial=0.0))
+        b_scale = max(1.0, np.abs(b).max(initial=0.0), np.abs(v).max(initial=0.0))
+        lam_scale = max(1.0, np.abs(lam).max(initial=0.0))
+        stationarity = np.abs(v + Mtl).max(initial=0.0) / v_scale
+        slack = b - self.M @ v
+        comp = np.abs(lam * slack)[~self.pure].max(initial=0.0) / (lam_scale * b_scale)
+        return float(max(stationarity, self._infeasibility(b, v) / b_scale, comp,
+                         -lam.min(initial=0.0) / lam_scale))
+
+    def solve(self, x) -> QPSolution:
+        """Solve at state x (shape (nx,))."""
+        x = np.asarray(x, float)
+        w, b = self._rhs(x)
+        nan = np.full(self.nz, np.nan)
+        if np.any(b[self.pure] < -ACCEPT_TOL):
+            return QPSolution(nan, np.zeros(self.m), np.zeros(self.m, bool), np.inf, "none",
+                              "infeasible")
+        order = [self.backend, "daqp" if self.backend == "proxsuite" else "proxsuite"]
+        for name in order:
+            try:
+                ok, v, lam = (self._solve_proxsuite if name == "proxsuite"
+                              else self._solve_daqp)(b)
+            except Exception:  # a solver failure means: try the other one
+                ok, v, lam = False, None, None
+            if v is None or not np.all(np.isfinite(v)):
+                continue
+            polished = self._polish(b, v, lam)
+            solver = name
+            if polished is not None:
+                v, lam = polished
+                solver += "+polish"
+            elif not ok:
+                continue
+            res = self.kkt_residual(b, v, lam)
+            if res > 1e-6:
+                continue
+            z = self.Linv.T @ (v - w)
+            lam_orig = lam / self.row_norm
+            slack = b - self.M @ v
+            active = ~self.pure & ((lam > ACCEPT_TOL) | (slack < ACCEPT_TOL))
+            return QPSolution(z, lam_orig, active, res, solver, "solved")
+        # Neither solver produced an acceptable point: most likely infeasible.
+        status = "infeasible" if self._maybe_infeasible(b) else "failed"
+        return QPSolution(nan, np.zeros(self.m), np.zeros(self.m, bool), np.inf, "none", status)
+
+    def _maybe_infeasible(self, b) -> bool:
+        from scipy.optimize import linprog
+
+        rows = ~self.pure
+        res = linprog(np.zeros(self.nz), A_ub=self.M[rows], b_ub=b[rows],
+                      bounds=[(None, None)] * self.nz, method="highs")
+        return res.status == 2
+
+
+def qp_solver(problem, backend: str = "proxsuite") -> QPSolver:
+    """A :class:`QPSolver` for an :class:`~dipctl.design.MPCProblem`."""
+    return QPSolver(problem.H, problem.F, problem.c, problem.G, problem.W, problem.S, backend)

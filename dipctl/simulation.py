@@ -1,0 +1,111 @@
+"""Closed loop: a controller on the nonlinear plant, sampled with a zero-order hold."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dipctl import plant
+from dipctl.metrics import compute_metrics
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """One closed-loop run.
+
+    Attributes
+    ----------
+    controller : str
+    t : ndarray (n+1,)
+        Sample times, s.
+    x : ndarray (n+1, 6)
+        State at each sample (after any disturbance applied at that sample).
+    u : ndarray (n,)
+        Input applied over each sample, N (after the actuator's saturation).
+    step_times : ndarray (n,)
+        Wall time of each controller call, s.
+    metrics : dict
+        See :func:`dipctl.metrics.compute_metrics`; extra controller counters are merged in.
+    """
+
+    controller: str
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    step_times: np.ndarray
+    metrics: dict = field(default_factory=dict)
+
+
+def resolve_controller(scenario, controller, **kwargs):
+    """A controller object from a name (``lqr``, ``mpc``, ``empc``) or an object with evaluate."""
+    if hasattr(controller, "evaluate"):
+        return controller
+    from dipctl import controllers
+
+    if controller == "lqr":
+        return controllers.lqr_controller(scenario)
+    if controller == "mpc":
+        return controllers.online_mpc(scenario)
+    if controller == "empc":
+        from dipctl.explicit import explicit_controller
+
+        return explicit_controller(scenario, **kwargs)
+    raise ValueError(f"unknown controller {controller!r} (expected lqr, mpc or empc)")
+
+
+def simulate(scenario, controller="lqr", **kwargs) -> SimulationResult:
+    """Run the scenario's closed loop on the nonlinear plant.
+
+    At each sample k (time k*Ts): apply the disturbances due by then (set the listed state
+    components), call the controller on the current state and time the call, saturate its output
+    to the input bounds (the actuator), and integrate the plant over one sample with RK4
+    (``simulation.substeps`` sub-steps) holding the input constant.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    controller : str or object with ``evaluate(x) -> (1,)``
+    **kwargs
+        Passed to the controller's factory (e.g. ``cache_dir`` for ``empc``).
+    """
+    ctrl = resolve_controller(scenario, controller, **kwargs)
+    if hasattr(ctrl, "reset"):
+        ctrl.reset()
+    name = getattr(ctrl, "name", type(ctrl).__name__)
+    params = scenario.plant_parameters()
+    Ts = float(scenario.sample_time)
+    n = int(round(scenario.simulation.duration / Ts))
+    substeps = scenario.simulation.substeps
+    u_lo, u_hi = scenario.input_bounds()
+    events = scenario.disturbance_events()
+
+    t = np.arange(n + 1) * Ts
+    x = np.zeros((n + 1, 6))
+    u = np.zeros(n)
+    step_times = np.zeros(n)
+    x[0] = scenario.initial_state()
+    next_event = 0
+    for k in range(n + 1):
+        while next_event < len(events) and events[next_event][0] <= t[k] + 1e-9:
+            for index, value in events[next_event][1].items():
+                x[k, index] = value
+            next_event += 1
+        if k == n:
+            break
+        start = time.perf_counter()
+        uk = ctrl.evaluate(x[k])
+        step_times[k] = time.perf_counter() - start
+        u[k] = min(max(float(np.asarray(uk).reshape(-1)[0]), u_lo), u_hi)
+        x[k + 1] = plant.rk4_step(x[k], u[k], Ts, params, substeps)
+
+    window_start = events[-1][0] if events else 0.0
+    cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)
+    metrics = compute_metrics(t, x, u, step_times, window_start=window_start,
+                              cart_limits=tuple(cart_limits))
+    for key in ("unsolved", "outside_partition_steps"):
+        if hasattr(ctrl, key):
+            metrics["unsolved_steps" if key == "unsolved" else key] = int(getattr(ctrl, key))
+    return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
+                            metrics=metrics)
