@@ -12,6 +12,7 @@ import traceback
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -251,6 +252,256 @@ def compare(
         title = f"{sc.name}: {sc.description}" if sc.description else sc.name
         _out().print(metrics_table(title, {n: r.metrics for n, r in results.items()}))
         _out().print("⏱ timing metrics vary from run to run.", style="dim")
+
+
+# -- explicit MPC ---------------------------------------------------------------------------
+CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir",
+                                                  help="Cache folder (default ./regions_cache).")]
+
+
+class _BuildProgress:
+    """A rich progress display on stderr while a partition is built (silent unless a terminal)."""
+
+    def __init__(self, enabled: bool, label: str):
+        from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.enabled = enabled and _err().is_terminal
+        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"),
+                                 TextColumn("regions {task.fields[regions]}"),
+                                 TextColumn("queue {task.fields[queue]}"), TimeElapsedColumn(),
+                                 console=_err(), transient=True)
+        self.label = label
+        self.task = None
+
+    def __enter__(self):
+        if self.enabled:
+            self.progress.start()
+            self.task = self.progress.add_task(self.label, regions=0, queue=0, total=None)
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.progress.stop()
+
+    def __call__(self, regions, queue, elapsed):
+        if self.enabled:
+            self.progress.update(self.task, regions=regions, queue=queue)
+
+    def waiting(self):
+        if self.enabled:
+            self.progress.update(self.task, description=f"{self.label} (waiting for another "
+                                 "process building the same partition)")
+
+
+def _build(scenario_arg, cache_dir, force, as_json, max_regions=None, time_limit=None):
+    from dipctl.explicit import build_partition
+    from dipctl.mpqp import BuildLimitError
+    from dipctl.scenario import load_scenario
+
+    sc = load_scenario(scenario_arg)
+    with _BuildProgress(not as_json, f"building regions for {sc.name}") as bar:
+        try:
+            res = build_partition(sc, cache_dir, force=force, progress=bar, on_wait=bar.waiting,
+                                  max_regions=max_regions, time_limit=time_limit)
+        except BuildLimitError as exc:
+            raise RuntimeError(f"build stopped: {exc}") from None
+    return sc, res
+
+
+def _active_set_counts(res) -> list[tuple[str, int]]:
+    labels = res.problem.row_labels
+    counts: dict[str, int] = {}
+    for row in res.partition.active:
+        name = ", ".join(labels[j] for j in np.flatnonzero(row)) or "(none: unconstrained)"
+        counts[name] = counts.get(name, 0) + 1
+    return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+
+
+def _build_doc(sc, res) -> dict:
+    part = res.partition
+    stats = res.provenance.get("stats", {})
+    build_seconds = stats.get("build_seconds", part.stats.get("build_seconds"))
+    return {
+        "scenario": sc.name,
+        "regions": int(part.n_regions),
+        "box": {"lower": part.lower.tolist(), "upper": part.upper.tolist()},
+        "tolerance": float(part.tol),
+        "constraints": int(res.problem.n_constraints),
+        "lps": int(part.stats.get("lps", 0)),
+        "qps": int(part.stats.get("qps", 0)),
+        "build_seconds": build_seconds,
+        "load_seconds": res.load_seconds if res.cache_hit else None,
+        "cache_hit": bool(res.cache_hit),
+        "cache_file": str(res.path),
+        "key": res.key,
+        "lqr_gain": res.problem.lqr.K.ravel().tolist(),
+        "active_sets": [{"active": a, "regions": n} for a, n in _active_set_counts(res)],
+    }
+
+
+@app.command("build-regions")
+def build_regions(
+    scenario: ScenarioArg = None,
+    cache_dir: CacheDirOpt = None,
+    force: Annotated[bool, typer.Option("--force", help="Rebuild even if cached.")] = False,
+    max_regions: Annotated[int | None, typer.Option("--max-regions", min=1,
+                                                    help="Stop beyond this many regions.")] = None,
+    time_limit: Annotated[float | None, typer.Option("--time-limit", min=0.001,
+                                                     help="Stop after this many seconds.")] = None,
+    as_json: JsonOpt = False,
+):
+    """Compute the explicit MPC's critical regions (or find them in the cache)."""
+    sc, res = _run(as_json, lambda: _build(scenario, cache_dir, force, as_json, max_regions,
+                                           time_limit))
+    doc = _build_doc(sc, res)
+    if as_json:
+        _emit_json(doc)
+        return
+    out = _out()
+    t = Table(title=f"{sc.name}: explicit MPC partition", title_justify="left", show_header=False)
+    t.add_column("")
+    t.add_column("", justify="right")
+    box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(doc["box"]["lower"],
+                                                             doc["box"]["upper"], strict=True))
+    rows = [("critical regions", str(doc["regions"])),
+            ("state box", box),
+            ("thinness tolerance (scaled box)", f"{doc['tolerance']:g}"),
+            ("constraints", str(doc["constraints"])),
+            ("LPs / QPs solved", f"{doc['lps']} / {doc['qps']}"),
+            ("build time (s)", fmt(doc["build_seconds"])),
+            ("cache", ("hit, loaded in " + fmt(doc["load_seconds"]) + " s") if doc["cache_hit"]
+             else "built and stored"),
+            ("cache file", doc["cache_file"])]
+    for k, v in rows:
+        t.add_row(k, v)
+    out.print(t)
+    a = Table(title="active sets", title_justify="left")
+    a.add_column("active constraints")
+    a.add_column("regions", justify="right")
+    for item in doc["active_sets"][:30]:
+        a.add_row(item["active"], str(item["regions"]))
+    if len(doc["active_sets"]) > 30:
+        a.add_row(f"… {len(doc['active_sets']) - 30} more", "")
+    out.print(a)
+
+
+@app.command()
+def verify(
+    scenario: ScenarioArg = None,
+    cache_dir: CacheDirOpt = None,
+    samples: Annotated[int, typer.Option("--samples", min=0,
+                                         help="Random states in the box.")] = 2000,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the random states.")] = 0,
+    as_json: JsonOpt = False,
+):
+    """Check the explicit law against an accurate online QP solve; exit 3 if a check fails."""
+    from dipctl.verify import verify_law
+
+    def work():
+        sc, res = _build(scenario, cache_dir, False, as_json)
+        return sc, res, verify_law(res.partition, res.problem, samples=samples, seed=seed)
+
+    sc, res, report = _run(as_json, work)
+    doc = {"scenario": sc.name, "regions": int(res.partition.n_regions),
+           "tolerance": float(res.partition.tol), "cache_file": str(res.path), **report}
+    if as_json:
+        _emit_json(doc)
+    else:
+        t = Table(title=f"{sc.name}: explicit law vs online QP", title_justify="left",
+                  show_header=False)
+        t.add_column("")
+        t.add_column("", justify="right")
+        for k in ("regions", "states", "max_du", "max_dz", "gaps", "overlaps",
+                  "active_set_mismatches", "infeasible_but_located", "reference_unsolved",
+                  "reference_max_kkt_residual"):
+            t.add_row(k.replace("_", " "), fmt(doc[k]))
+        t.add_row("reference solvers", ", ".join(f"{k}: {v}" for k, v in
+                                                 doc["reference_solvers"].items()))
+        t.add_row("result", "[green]pass[/]" if doc["ok"] else "[bold red]FAIL[/]")
+        _out().print(t)
+    if not doc["ok"]:
+        raise typer.Exit(EXIT_CHECK)
+
+
+cache_app = typer.Typer(help="Show and manage the region cache.", no_args_is_help=True,
+                        context_settings={"help_option_names": ["-h", "--help"]})
+app.add_typer(cache_app, name="cache")
+
+
+def _cache_dir(cache_dir):
+    from dipctl import cache
+
+    return Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()
+
+
+@cache_app.command("list")
+def cache_list(cache_dir: CacheDirOpt = None, as_json: JsonOpt = False):
+    """List the cached partitions."""
+    from dipctl import cache
+
+    folder = _cache_dir(cache_dir)
+    entries = _run(as_json, lambda: cache.list_entries(folder) if folder.exists() else [])
+    if as_json:
+        _emit_json({"cache_dir": str(folder), "entries": entries})
+        return
+    t = Table(title=f"cache: {folder}", title_justify="left")
+    for col in ("key", "scenario", "regions", "size (kB)", "created", "ok"):
+        t.add_column(col)
+    for e in entries:
+        t.add_row(e["key"], str(e.get("scenario")), fmt(e.get("regions")),
+                  f"{e['size_bytes'] / 1024:.1f}", str(e.get("created")),
+                  "yes" if e["ok"] else f"no: {e.get('reason')}")
+    _out().print(t)
+
+
+@cache_app.command("info")
+def cache_info(key: Annotated[str, typer.Argument(help="Cache key or file.")],
+               cache_dir: CacheDirOpt = None, as_json: JsonOpt = False):
+    """Show the provenance of one cached partition."""
+    from dipctl import cache
+
+    def work():
+        path = Path(key)
+        if not path.exists():
+            path = _cache_dir(cache_dir) / f"{key}.h5"
+        if not path.exists():
+            raise InputError(f"{key}: no such cache entry in {_cache_dir(cache_dir)}")
+        try:
+            return cache.load_entry(path)
+        except cache.CacheCorrupt as exc:
+            raise InputError(f"{path}: unreadable cache file: {exc}") from None
+
+    entry = _run(as_json, work)
+    prov = {k: v for k, v in entry.provenance.items() if k != "row_labels"}
+    doc = {"key": entry.key, "path": str(entry.path),
+           "regions": int(np.asarray(entry.arrays.get("n_regions", -1))), "provenance": prov}
+    if as_json:
+        _emit_json(doc)
+    else:
+        _out().print_json(json.dumps(json_safe(doc)))
+
+
+@cache_app.command("clear")
+def cache_clear(keys: Annotated[list[str] | None, typer.Argument(help="Keys (default all).")]
+                = None, cache_dir: CacheDirOpt = None, as_json: JsonOpt = False):
+    """Remove cached partitions (all, or the given keys)."""
+    from dipctl import cache
+
+    folder = _cache_dir(cache_dir)
+
+    def work():
+        if not folder.exists():
+            return 0
+        try:
+            return cache.clear(folder, keys or None)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+
+    n = _run(as_json, work)
+    if as_json:
+        _emit_json({"cache_dir": str(folder), "removed_files": n})
+    else:
+        _out().print(f"removed {n} file(s) from {folder}", markup=False, highlight=False)
 
 
 def main():

@@ -60,6 +60,24 @@ class QPSolution:
     status: str
 
 
+def spd_solve(H, rhs, refinements: int = 2):
+    """Solve ``H y = rhs`` for a symmetric positive definite, possibly badly scaled H.
+
+    Diagonal equilibration, Cholesky, then iterative refinement with the residual computed in
+    extended precision (``np.longdouble``): with cond(H) ~ 5e9 a plain double solve is off by
+    ~1e-6 on the study's problem, the refined one by ~1e-10.
+    """
+    d = 1.0 / np.sqrt(np.diag(H))
+    factor = sla.cho_factor(d[:, None] * H * d[None, :], lower=True)
+    dr = d.reshape(-1, *([1] * (np.ndim(rhs) - 1)))  # rhs may be (n,) or (n, k)
+    y = dr * sla.cho_solve(factor, dr * rhs)
+    Hl, rl = np.asarray(H, np.longdouble), np.asarray(rhs, np.longdouble)
+    for _ in range(refinements):
+        r = (rl - Hl @ y.astype(np.longdouble)).astype(float)
+        y = y + dr * sla.cho_solve(factor, dr * r)
+    return y
+
+
 class QPSolver:
     """Accurate solver for the parametric QP of an :class:`~dipctl.design.MPCProblem`.
 
@@ -78,8 +96,19 @@ class QPSolver:
         if backend not in ("proxsuite", "daqp"):
             raise ValueError(f"unknown QP backend {backend!r}")
         self.backend = backend
-        self.L = np.linalg.cholesky(self.H)
-        self.Linv = sla.solve_triangular(self.L, np.eye(self.H.shape[0]), lower=True)
+        # Equilibrate before factorising: H = D^-1 Hs D^-1 with unit diagonal Hs lowers the
+        # condition number from ~5e9 to ~5e7 on the study's problem, and the factor L = D^-1 Ls
+        # of H = L L' is correspondingly more accurate.
+        d = 1.0 / np.sqrt(np.diag(self.H))
+        Ls = np.linalg.cholesky(d[:, None] * self.H * d[None, :])
+        self.L = Ls / d[:, None]
+        self.Linv = sla.solve_triangular(Ls, np.eye(self.H.shape[0]), lower=True) * d[None, :]
+        # The unconstrained optimum z_u(x) = Ku x + ku. Forming q = F x + c in double and then
+        # solving H z = -q loses ~1e-6 in z on the study's problem (the rounding of q is
+        # amplified by cond(H)); the matrix Ku = -H^{-1} F, computed once with refinement, is
+        # accurate, and every solution is written as z_u plus a correction.
+        self.Ku = spd_solve(self.H, -self.F)
+        self.ku = spd_solve(self.H, -self.c)
         M = self.G @ self.Linv.T
         self.row_norm = np.linalg.norm(M, axis=1)
         # Rows with no dependence on z only restrict the state; keep them out of the QP.
@@ -151,6 +180,35 @@ class QPSolver:
                 return v_p, np.maximum(lam_p, 0.0)
         return None
 
+    def _null_space_solution(self, x, idx):
+        """z for the active set idx, solved in the original coordinates by the null-space method.
+
+        Mapping v back through ``z = L^{-T}(v - w)`` subtracts two large vectors (|v|, |w| ~ 1e4
+        on the study's problem) and loses about 1e-6 absolute in z. Here ``z = z_u + delta``
+        with the accurate unconstrained optimum z_u, the active rows are met exactly
+        (``G_A delta = b_A - G_A z_u``) and only the reduced Hessian ``N'HN`` is inverted.
+        Returns None if the result is not primal/dual feasible.
+        """
+        z_u = self.Ku @ x + self.ku
+        rhs = self.W + self.S @ x
+        if idx.size == 0:
+            z, lam = z_u, np.zeros(0)
+        else:
+            GA = self.G[idx]
+            d_p = np.linalg.lstsq(GA, rhs[idx] - GA @ z_u, rcond=None)[0]
+            N = sla.null_space(GA)
+            if N.shape[1]:
+                d_p = d_p - N @ spd_solve(N.T @ self.H @ N, N.T @ (self.H @ d_p))
+            z = z_u + d_p
+            # Stationarity: H z + q + G_A' lam = H (z - z_u) + G_A' lam = 0.
+            lam = np.linalg.lstsq(GA.T, -(self.H @ d_p), rcond=None)[0]
+        scale = max(1.0, np.abs(rhs).max(), np.abs(self.G @ z).max())
+        if lam.min(initial=0.0) < -1e-7 * max(1.0, np.abs(lam).max(initial=0.0)):
+            return None
+        if np.max(self.G[~self.pure] @ z - rhs[~self.pure], initial=0.0) > 1e-9 * scale:
+            return None
+        return z
+
     def _infeasibility(self, b, v):
         return float(np.max(self.M[~self.pure] @ v - b[~self.pure], initial=0.0))
 
@@ -198,11 +256,12 @@ class QPSolver:
             res = self.kkt_residual(b, v, lam)
             if res > 1e-6:
                 continue
-            z = self.Linv.T @ (v - w)
-            lam_orig = lam / self.row_norm
             slack = b - self.M @ v
             active = ~self.pure & ((lam > ACCEPT_TOL) | (slack < ACCEPT_TOL))
-            return QPSolution(z, lam_orig, active, res, solver, "solved")
+            z = self._null_space_solution(x, np.flatnonzero(lam > ACCEPT_TOL))
+            if z is None:  # keep the normalised solution (mapping back loses a few digits)
+                z = self.Linv.T @ (v - w)
+            return QPSolution(z, lam / self.row_norm, active, res, solver, "solved")
         # Neither solver produced an acceptable point: most likely infeasible.
         status = "infeasible" if self._maybe_infeasible(b) else "failed"
         return QPSolution(nan, np.zeros(self.m), np.zeros(self.m, bool), np.inf, "none", status)

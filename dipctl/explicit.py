@@ -1,0 +1,185 @@
+"""The explicit MPC of a scenario: build (or load from the cache) its partition, evaluate the law.
+
+The partition is computed by our engine (:func:`dipctl.mpqp.solve_mpqp`) from the same
+:class:`~dipctl.design.MPCProblem` the online MPC solves, and cached in HDF5 under a key made of
+the numbers that define the mpQP (:func:`dipctl.cache.cache_key`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dipctl import cache
+from dipctl.design import MPCProblem, mpc_problem
+from dipctl.mpqp import ENGINE_VERSION, Partition, solve_mpqp
+
+FALLBACKS = ("lqr", "mpc", "nearest", "soft")
+
+
+def problem_arrays(problem: MPCProblem) -> dict:
+    """The numbers that define the mpQP (what the cache key is made of)."""
+    return {"H": problem.H, "F": problem.F, "G": problem.G, "W": problem.W, "S": problem.S,
+            "c": problem.c}
+
+
+def partition_settings(problem: MPCProblem, tol: float) -> dict:
+    """Everything besides the matrices that changes the partition: box, tolerance, engine."""
+    return {"lower": problem.lower.tolist(), "upper": problem.upper.tolist(), "tol": float(tol),
+            "engine_version": ENGINE_VERSION}
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """A partition with where it came from."""
+
+    partition: Partition
+    problem: MPCProblem
+    key: str
+    path: Path
+    cache_hit: bool
+    load_seconds: float
+    provenance: dict
+
+
+def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=None,
+                    on_wait=None, max_regions=None, time_limit=None) -> BuildResult:
+    """Build the scenario's partition, or load it from the cache when it is there.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    cache_dir : path, optional
+        Default :func:`dipctl.cache.default_cache_dir` (``./regions_cache``).
+    force : bool
+        Rebuild even when the cache has the partition (the old file stays until the new one is
+        complete).
+    progress : callable, optional
+        ``progress(regions, queue, elapsed_s)`` while building.
+    on_wait : callable, optional
+        Called once if another process is building the same partition (we then wait for it).
+    max_regions, time_limit : optional
+        Override the scenario's ``regions.max_regions`` and ``regions.time_limit``.
+    """
+    problem = mpc_problem(scenario)
+    reg = scenario.regions
+    tol = float(reg.tolerance)
+    key = cache.cache_key(problem_arrays(problem), partition_settings(problem, tol))
+    cache_dir = Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()
+
+    def build():
+        part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
+                          problem.lower, problem.upper, problem.c, tol=tol,
+                          max_regions=max_regions or reg.max_regions,
+                          time_limit=time_limit or reg.time_limit, progress=progress)
+        stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
+        provenance = {
+            "scenario": scenario.name,
+            "regions": int(part.n_regions),
+            "constraints": int(problem.n_constraints),
+            "tolerance": tol,
+            "box_lower": problem.lower.tolist(),
+            "box_upper": problem.upper.tolist(),
+            "row_labels": "\n".join(problem.row_labels),
+            "stats": stats,
+        }
+        return part.to_arrays(), problem_arrays(problem), provenance
+
+    entry = cache.get_or_build(cache_dir, key, build, force=force, on_wait=on_wait)
+    part = Partition.from_arrays(entry.arrays)
+    return BuildResult(partition=part, problem=problem, key=key, path=Path(entry.path),
+                       cache_hit=entry.hit, load_seconds=entry.load_seconds,
+                       provenance=entry.provenance)
+
+
+@dataclass(frozen=True)
+class ExplicitLaw:
+    """The first move of the explicit MPC law, ``u0(x)``, over the cached partition.
+
+    ``evaluate`` and ``locate`` accept one state (6,) or a batch (n, 6).
+    """
+
+    partition: Partition
+    problem: MPCProblem
+    build: BuildResult | None = None
+
+    @property
+    def n_regions(self) -> int:
+        return self.partition.n_regions
+
+    def locate(self, x):
+        """Region index of each state; -1 outside the partition (lowest index on shared facets)."""
+        return self.partition.locate(x)
+
+    def evaluate(self, x):
+        """u0: shape (1,) for a state (6,), (n, 1) for (n, 6); NaN rows outside the partition."""
+        z = self.partition.evaluate(x)
+        return z[..., :1]
+
+
+def explicit_law(scenario, cache_dir=None, **kwargs) -> ExplicitLaw:
+    """The scenario's explicit law (built, or loaded from the cache)."""
+    res = build_partition(scenario, cache_dir, **kwargs)
+    return ExplicitLaw(partition=res.partition, problem=res.problem, build=res)
+
+
+@dataclass
+class ExplicitMPC:
+    """Controller ``empc``: the explicit law, with the scenario's fallback outside its partition.
+
+    Outside the partition the controller uses ``fallback``: ``lqr`` (u = -Kx; the actuator
+    saturates it), ``mpc`` (the online QP), ``nearest`` (the law of the region whose Chebyshev
+    centre is nearest in the scaled box) or ``soft`` (reserved for the soft-constrained law; falls
+    back to ``lqr`` until one is configured). Each such step is counted in
+    ``outside_partition_steps``.
+    """
+
+    law: ExplicitLaw
+    fallback: str = "lqr"
+    name: str = "empc"
+    outside_partition_steps: int = 0
+    _online: object = field(default=None, repr=False)
+
+    def reset(self) -> None:
+        self.outside_partition_steps = 0
+
+    def _fallback(self, x):
+        if self.fallback == "mpc":
+            if self._online is None:
+                from dipctl.qp import qp_solver
+
+                self._online = qp_solver(self.law.problem)
+            sol = self._online.solve(x)
+            if sol.status == "solved":
+                return sol.z[:1]
+        if self.fallback == "nearest":
+            p = self.law.partition
+            hw = 0.5 * (p.upper - p.lower)
+            d = np.abs((p.chebyshev_centre - x) / hw).max(axis=1)
+            i = int(np.argmin(d))
+            return (p.law_F[i] @ x + p.law_g[i])[:1]
+        return -(self.law.problem.lqr.K @ x)
+
+    def evaluate(self, x):
+        x = np.asarray(x, float)
+        u = self.law.evaluate(x)
+        if x.ndim == 1:
+            if np.isnan(u[0]):
+                self.outside_partition_steps += 1
+                u = self._fallback(x)
+            return u
+        bad = np.isnan(u[:, 0])
+        if bad.any():
+            self.outside_partition_steps += int(bad.sum())
+            u = u.copy()
+            for i in np.flatnonzero(bad):
+                u[i] = self._fallback(x[i])
+        return u
+
+
+def explicit_controller(scenario, cache_dir=None, **kwargs) -> ExplicitMPC:
+    """The ``empc`` controller of a scenario."""
+    law = explicit_law(scenario, cache_dir, **kwargs)
+    return ExplicitMPC(law=law, fallback=scenario.regions.outside)
