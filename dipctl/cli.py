@@ -37,6 +37,8 @@ ScenarioArg = Annotated[
     typer.Argument(help="Scenario YAML file or packaged scenario name (default: paper-case1)."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir",
+                                                  help="Cache folder (default ./regions_cache).")]
 
 
 def _out() -> Console:
@@ -180,6 +182,13 @@ def schema():
     sys.stdout.write(json.dumps(scenario_json_schema(), indent=2) + "\n")
 
 
+def _controller_options(name: str, cache_dir, bar) -> dict:
+    """Factory options of a controller: the explicit MPC needs its cache and a progress bar."""
+    if name != "empc":
+        return {}
+    return {"cache_dir": cache_dir, "progress": bar, "on_wait": bar.waiting}
+
+
 def _write_trajectories(path: Path, results) -> None:
     from dipctl.io import write_trajectories
 
@@ -193,6 +202,7 @@ def simulate(
                                             help="lqr | mpc | empc")] = "lqr",
     out: Annotated[Path | None, typer.Option("--out", help="Write the trajectory: .h5 or .csv")]
     = None,
+    cache_dir: CacheDirOpt = None,
     as_json: JsonOpt = False,
 ):
     """Simulate one controller on the nonlinear plant."""
@@ -207,7 +217,8 @@ def simulate(
         if out is not None and out.suffix.lower() not in (".h5", ".hdf5", ".csv"):
             raise InputError(f"--out: {out}: extension must be .h5, .hdf5 or .csv")
         sc = load_scenario(scenario)
-        res = run_sim(sc, controller)
+        with _BuildProgress(not as_json, "building regions") as bar:
+            res = run_sim(sc, controller, **_controller_options(controller, cache_dir, bar))
         if out is not None:
             _write_trajectories(out, {controller: res})
         return sc, res
@@ -228,6 +239,7 @@ def compare(
     scenario: ScenarioArg = None,
     out: Annotated[Path | None, typer.Option("--out", help="Write trajectories: .h5 or .csv")]
     = None,
+    cache_dir: CacheDirOpt = None,
     as_json: JsonOpt = False,
 ):
     """Run every controller of a scenario and print their metrics side by side."""
@@ -238,7 +250,9 @@ def compare(
         if out is not None and out.suffix.lower() not in (".h5", ".hdf5", ".csv"):
             raise InputError(f"--out: {out}: extension must be .h5, .hdf5 or .csv")
         sc = load_scenario(scenario)
-        results = {name: run_sim(sc, name) for name in sc.controllers}
+        with _BuildProgress(not as_json, "building regions") as bar:
+            results = {name: run_sim(sc, name, **_controller_options(name, cache_dir, bar))
+                       for name in sc.controllers}
         if out is not None:
             _write_trajectories(out, results)
         return sc, results
@@ -255,8 +269,6 @@ def compare(
 
 
 # -- explicit MPC ---------------------------------------------------------------------------
-CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir",
-                                                  help="Cache folder (default ./regions_cache).")]
 
 
 class _BuildProgress:
@@ -274,21 +286,27 @@ class _BuildProgress:
         self.task = None
 
     def __enter__(self):
-        if self.enabled:
-            self.progress.start()
-            self.task = self.progress.add_task(self.label, regions=0, queue=0, total=None)
         return self
 
     def __exit__(self, *exc):
-        if self.enabled:
+        if self.task is not None:
             self.progress.stop()
+            self.task = None
+
+    def _start(self):
+        # Started on the first report only, so a cache hit draws nothing.
+        if self.enabled and self.task is None:
+            self.progress.start()
+            self.task = self.progress.add_task(self.label, regions=0, queue=0, total=None)
 
     def __call__(self, regions, queue, elapsed):
-        if self.enabled:
+        self._start()
+        if self.task is not None:
             self.progress.update(self.task, regions=regions, queue=queue)
 
     def waiting(self):
-        if self.enabled:
+        self._start()
+        if self.task is not None:
             self.progress.update(self.task, description=f"{self.label} (waiting for another "
                                  "process building the same partition)")
 

@@ -664,7 +664,7 @@ def test_packaged_scenario_loads_with_the_study_formulation(name):
     assert sc.input_bounds() == (-12.0, 12.0)
     assert sc.mpc.cart_bounds is None
     assert sc.sample_time == 0.005 and sc.simulation.duration == 10.0
-    assert sc.controllers == ("lqr", "mpc")
+    assert sc.controllers == ("lqr", "mpc", "empc")
     assert sc.plant_parameters() == PlantParameters()
     default = parse_scenario("name: default\n")
     for mine, theirs in zip(sc.weight_matrices(), default.weight_matrices(), strict=True):

@@ -71,4 +71,4 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
     theta2_deg: -2           # deg
   disturbances: []           # none in this case
 
-controllers: [lqr, mpc]      # compared in the study: LQR and (explicit) MPC
+controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)

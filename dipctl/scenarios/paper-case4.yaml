@@ -72,4 +72,4 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
       set:
         cart: 0.1            # m (the caption of Fig. 7 says 0.01 m; its text says 0.1 m)
 
-controllers: [lqr, mpc]      # compared in the study: LQR and (explicit) MPC
+controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
