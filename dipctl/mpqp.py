@@ -79,11 +79,23 @@ _LICQ_TOL = 1e-7
 _ZERO_ROW = 1e-11
 #: Constant rows of a region description within this of zero vanish identically (degenerate).
 _ZERO_CONST = 1e-10
-#: Relaxation used when asking "non-empty at all?" (lower-dimensional faces count as non-empty).
-_TOUCH = 1e-9
+#: Relaxation (scaled box units) used when asking "non-empty at all?": lower-dimensional faces
+#: count as non-empty. It is generous on purpose: daqp (like HiGHS at 1e-7) can be wrong by a
+#: few 1e-7 on the thin wedge-shaped regions of the study's problem, and an "empty" verdict is
+#: relied upon (no exploration past it; redundancy certificates), so it must be certain.
+_TOUCH = 1e-6
+#: Relaxation of the other rows in the per-row redundancy test (same reason: a row is dropped
+#: only when it is certainly redundant; a facet smaller than this may be lost, growing the
+#: region by at most about this much, within the location tolerance).
+_REDUNDANCY_RELAX = 1e-6
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
+#: Use the exploration's empty verdicts to drop rows without an LP (see _known_redundant).
+#: Off: an "empty" verdict from daqp on a thin slab is not certain enough to drop a facet on.
+_USE_EXPLORATION_CERTIFICATES = False
+#: Candidate status in the visited map (exploration) -- used again by the clean-up.
+_QUEUED, _EMPTY, _NONEMPTY, _LICQ = -1, 0, 1, 2
 #: Version of the engine (part of the cache key the lead computes).
 ENGINE_VERSION = "1"
 
@@ -370,7 +382,91 @@ class _Counter:
         self.qps = 0
 
 
-def _ldp_feasible(R, r, margin, n, counter, box=True):
+def _merge_parallel(A, bu, bl, nb):
+    """Merge general rows whose normals agree up to sign into two-sided rows.
+
+    Rows whose unit normals are within about 1.4e-7 rad of each other (|cos| ≥ 1 - 1e-14) are
+    put in the group of the first such row and expressed with its normal; the hyperplanes move
+    by at most ~4e-7 in the scaled box (below the tolerances this oracle is used with).
+    Returns (A, bu, bl) with the simple bounds untouched, or (None, ...) when some group's
+    lower bound exceeds its upper bound.
+    """
+    if A.shape[0] < 2:
+        return A, bu, bl
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    U = A / norms[:, None]
+    G = U @ U.T
+    close = np.abs(G) >= 1.0 - 1e-14
+    rep = np.argmax(close, axis=1)  # first row close to each row (itself at the latest)
+    if np.all(rep == np.arange(len(rep))):
+        return A, bu, bl
+    sgn = np.sign(G[np.arange(len(rep)), rep])
+    up = bu[nb:] / norms
+    lo = bl[nb:] / norms
+    # In the representative's orientation: lower ≤ U[rep]·x ≤ upper.
+    cu = np.where(sgn > 0, up, -lo)
+    cl = np.where(sgn > 0, lo, -up)
+    reps, inv = np.unique(rep, return_inverse=True)
+    g = len(reps)
+    gu = np.full(g, np.inf)
+    gl = np.full(g, -np.inf)
+    np.minimum.at(gu, inv, cu)
+    np.maximum.at(gl, inv, cl)
+    if np.any(gl > gu):
+        return None, None, None
+    gu = np.minimum(gu, _INF)
+    gl = np.maximum(gl, -_INF)
+    return U[reps], np.concatenate([bu[:nb], gu]), np.concatenate([bl[:nb], gl])
+
+
+def _daqp_feasible(A, bu, bl, nb, nv, accept=1e-5):
+    """Is {x : bl ≤ (x[:nb]; A x) ≤ bu} non-empty? Robust wrapper around daqp's LDP.
+
+    ``nb`` leading entries of ``bu``/``bl`` are simple bounds on the first ``nb`` variables
+    (``nv`` variables in all). daqp with a very tight primal tolerance is accurate when it
+    finds a point, but on thin slabs bounded by (nearly) opposite rows, which the study's
+    problem is full of, it can report infeasibility wrongly. So an "infeasible" answer is
+    re-checked with daqp's default tolerance (1e-6): infeasible there means infeasible; a
+    point found there that violates the rows by at most ``accept`` counts as feasible (callers
+    for whom over-inclusion is safe pass a generous ``accept``); otherwise one more tight solve
+    starting from that point decides.
+
+    Returns (feasible, x, exact) where ``exact`` is False when the answer rests on the loose
+    point only.
+    """
+    H, f = _EYE[nv], _ZEROS[nv]
+    sense = np.zeros(len(bu), dtype=np.int32)
+    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+    if flag == 1:
+        return True, x, True
+    # Rows with the same normal up to sign (slabs, repeated hyperplanes: common here) confuse
+    # daqp; merge each such group into one two-sided row and ask again.
+    A, bu, bl = _merge_parallel(A, bu, bl, nb)
+    if A is None:
+        return False, None, True  # a slab of negative width
+    sense = np.zeros(len(bu), dtype=np.int32)
+    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+    if flag == 1:
+        return True, x, True
+    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense)
+    if flag != 1:
+        return False, None, True
+    ax = A @ x
+    viol = max(
+        float(np.max(ax - bu[nb:], initial=-np.inf)),
+        float(np.max(bl[nb:] - ax, initial=-np.inf)),
+        float(np.max(x[:nb] - bu[:nb], initial=-np.inf)),
+        float(np.max(bl[:nb] - x[:nb], initial=-np.inf)),
+    )
+    if viol <= 1e-10:
+        return True, x, True
+    x2, _, flag, _ = daqp.solve(H, -x, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+    if flag == 1:
+        return True, x2, True
+    return viol <= accept, x, False
+
+
+def _ldp_feasible(R, r, margin, n, counter, box=True, accept=1e-5):
     """Is {θ̃ : R θ̃ ≤ r - margin, -1 + margin ≤ θ̃ ≤ 1 - margin} non-empty? Rows of R unit norm.
 
     Returns (feasible, point). With ``margin = tol`` this asks whether the region holds a ball
@@ -387,20 +483,39 @@ def _ldp_feasible(R, r, margin, n, counter, box=True):
     else:
         bu = r - margin
         bl = np.full(k, -_INF)
-    x, _, flag, _ = daqp.solve(
-        _EYE[n],
-        _ZEROS[n],
-        R,
-        bu,
-        bl,
-        np.zeros(len(bu), dtype=np.int32),
-        primal_tol=_DAQP_PRIMAL_TOL,
-    )
-    return flag == 1, x
+    ok, x, exact = _daqp_feasible(R, bu, bl, n if box else 0, n, accept)
+    if ok and not exact and margin > 0:
+        # Only a loose point: decide thickness by the Chebyshev LP in HiGHS (rare, slow).
+        counter.lps += 1
+        _, rad = _chebyshev_highs(R, r, n, box)
+        ok = rad >= margin
+    return ok, x
 
 
 _EYE = {n: np.eye(n) for n in range(1, 64)}
 _ZEROS = {n: np.zeros(n) for n in range(1, 64)}
+
+
+def _chebyshev_highs(R, r, n, box):
+    """Chebyshev ball of {R θ̃ ≤ r} (∩ box) by HiGHS: (centre, radius). Fallback only."""
+    from scipy.optimize import linprog
+
+    if box:
+        R = np.vstack([R, np.eye(n), -np.eye(n)])
+        r = np.concatenate([r, np.ones(2 * n)])
+    nr = np.linalg.norm(R, axis=1)
+    cost = np.zeros(n + 1)
+    cost[-1] = -1.0
+    res = linprog(
+        cost,
+        A_ub=np.hstack([R, nr[:, None]]),
+        b_ub=r,
+        bounds=[(None, None)] * (n + 1),
+        method="highs",
+    )
+    if res.status != 0:
+        return None, -np.inf
+    return res.x[:n], float(res.x[n])
 
 
 def _chebyshev(R, r, n, counter):
@@ -453,7 +568,7 @@ def _licq_factor(nrm, act):
     return Li.T @ Li
 
 
-def _region_rows(nrm, act, Kinv):
+def _region_rows(nrm, act, Kinv, with_ids=False):
     """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
 
     Rows: λ_A(θ̃) ≥ 0 for the active constraints (first ``len(act)`` rows), the slacks of the
@@ -468,7 +583,8 @@ def _region_rows(nrm, act, Kinv):
     the kept regions do not overlap.
 
     Returns (R, r, status) with status "ok", "empty" or "lex" (non-empty only for ε = 0:
-    explored, never kept).
+    explored, never kept); with ``with_ids`` also the origin of every row: i for λ_i
+    (i in A), m + j for the slack of constraint j, -1 for parameter-only rows.
     """
     m = nrm.M.shape[0]
     na = len(act)
@@ -503,9 +619,14 @@ def _region_rows(nrm, act, Kinv):
             if not _lex_positive(act, inact, Kinv, MIA, pos):
                 status = "lex"
                 break
-        keep = ~const
-        R, r, norms = R[keep], r[keep], norms[keep]
+    keep = ~const
+    R, r, norms = R[keep], r[keep], norms[keep]
     inv = 1.0 / norms
+    if with_ids:
+        ids = np.concatenate(
+            [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
+        )
+        return R * inv[:, None], r * inv, status, ids[keep]
     return R * inv[:, None], r * inv, status
 
 
@@ -557,23 +678,21 @@ def _pair_compatibility(nrm, counter):
     n = nrm.E.shape[1]
     p = len(nrm.t)
     A = np.vstack([np.hstack([-nrm.E, nrm.M]), np.hstack([nrm.T, np.zeros((p, nz))])])
-    bu0 = np.concatenate([np.ones(n), np.full(nz, _INF), nrm.d + _TOUCH, nrm.t + _TOUCH])
-    bl0 = np.concatenate([-np.ones(n), np.full(nz, -_INF), np.full(m + p, -_INF)])
-    H = np.eye(n + nz)
-    f = np.zeros(n + nz)
+    rown = np.linalg.norm(A, axis=1)
+    bu0 = np.concatenate(
+        [np.ones(n) + _TOUCH, np.full(nz, _INF), np.concatenate([nrm.d, nrm.t]) + _TOUCH * rown]
+    )
+    bl0 = np.concatenate([-np.ones(n) - _TOUCH, np.full(nz, -_INF), np.full(m + p, -_INF)])
     off = n + nz
 
     def feasible(ids):
         counter.lps += 1
-        sense = np.zeros(off + m + p, dtype=np.int32)
         bu = bu0.copy()
         bl = bl0.copy()
         for i in ids:
-            sense[off + i] = 5
-            bu[off + i] = nrm.d[i]
-            bl[off + i] = nrm.d[i]
-        _, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-10)
-        return flag == 1
+            # "Active" as a thin two-sided band rather than an equality (a relaxation: safe).
+            bl[off + i] = nrm.d[i] - _TOUCH * rown[i]
+        return _daqp_feasible(A, bu, bl, n + nz, n + nz)[0]  # over-inclusion is safe
 
     can = [feasible([i]) for i in range(m)]
     possible = 0
@@ -674,7 +793,12 @@ def _feasible_parameter(nrm, counter):
 
 
 def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state):
-    """Graph search over active sets; fills ``state`` (visited set, kept regions)."""
+    """Graph search over active sets; fills ``state``.
+
+    ``state["visited"]`` maps each candidate's bit mask to its status (_EMPTY: no parameter
+    satisfies its region's inequalities, even relaxed by _TOUCH; _NONEMPTY: kept, thin or
+    lexicographically rejected; _LICQ: LICQ fails), ``state["kept"]`` lists the kept regions.
+    """
     m, nz = nrm.M.shape
     n = nrm.E.shape[1]
     visited = state["visited"]
@@ -686,7 +810,7 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
         for i in s:
             mask |= 1 << i
         if mask not in visited:
-            visited.add(mask)
+            visited[mask] = _QUEUED
             queue.append(mask)
     last_report = time.perf_counter()
     while queue:
@@ -704,13 +828,16 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
         act = _bits(mask)
         explore_down = False  # supersets
         explore_up = False  # subsets
+        visited[mask] = _EMPTY
         if len(act) > nz:
             state["licq_failures"] += 1
+            visited[mask] = _LICQ
             explore_up = True
         else:
             Lk = _licq_factor(nrm, act) if act else np.zeros((0, 0))
             if Lk is None:
                 state["licq_failures"] += 1
+                visited[mask] = _LICQ
                 explore_up = True
             else:
                 R, r, status = _region_rows(nrm, act, Lk)
@@ -732,11 +859,13 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                         if touch:
                             state["thin"] += 1
                             explore_up = explore_down = True
+        if explore_down:
+            visited[mask] = _NONEMPTY
         if explore_up:
             for i in act:
                 sub = mask & ~(1 << i)
                 if sub not in visited:
-                    visited.add(sub)
+                    visited[sub] = _QUEUED
                     queue.append(sub)
         if explore_down and len(act) <= nz:
             allowed = possible & ~mask
@@ -745,7 +874,7 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
             for j in _bits(allowed):
                 sup = mask | (1 << j)
                 if sup not in visited:
-                    visited.add(sup)
+                    visited[sup] = _QUEUED
                     queue.append(sup)
 
 
@@ -900,7 +1029,7 @@ def _solve(
     nrm = _normalise(H, F, G, W, S, c, lower, upper)
     m = nrm.M.shape[0]
     state = {
-        "visited": set(),
+        "visited": {},
         "kept": [],
         "candidates": 0,
         "licq_failures": 0,
@@ -908,6 +1037,7 @@ def _solve(
         "repairs": 0,
         "lex": 0,
         "unresolved": 0,
+        "rows_known_redundant": 0,
     }
     stats_extra = {}
     if nrm.infeasible:
@@ -926,7 +1056,7 @@ def _solve(
     if seeds:
         _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state)
         t1 = time.perf_counter()
-        _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter)
+        _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0)
         t_fin += time.perf_counter() - t1
         # Repair check: random parameters that no kept region contains get a QP solve.
         rng = np.random.default_rng(seed)
@@ -951,7 +1081,7 @@ def _solve(
             state["repairs"] += len(new_seeds)
             _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, new_seeds, state)
             t1 = time.perf_counter()
-            _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter)
+            _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0)
             t_fin += time.perf_counter() - t1
     stats_extra["explore_seconds"] = time.perf_counter() - t_explore - t_fin
     stats_extra["finalise_seconds"] = t_fin
@@ -966,6 +1096,7 @@ def _solve(
         "lex_rejected": state["lex"],
         "repairs": state["repairs"],
         "unresolved": state["unresolved"],
+        "rows_known_redundant": state["rows_known_redundant"],
         "constraints_used": m,
         **stats_extra,
         "build_seconds": time.perf_counter() - t0,
@@ -1002,10 +1133,11 @@ def _minimal_rows(R, r, n, counter, rng):
     2. One LP gives the Chebyshev ball (redundant rows do not change it).
     3. Rays from its centre in random directions certify the rows they hit first as facets
        (vectorised, no solve).
-    4. Each row still undecided is a facet iff {R_j θ̃ ≤ r_j (j ≠ i), R_i θ̃ ≥ r_i + 1e-9} is
-       non-empty: one least-distance problem each, on one set of arrays whose bounds are
-       switched in place (two-sided rows: no matrix is rebuilt). A redundant row is switched
-       off for the later tests (dropping a redundant row does not change the polytope).
+    4. Each row still undecided is kept iff {R_j θ̃ ≤ r_j + δ (j ≠ i), R_i θ̃ ≥ r_i + 1e-9}
+       is non-empty (δ = _REDUNDANCY_RELAX): one least-distance problem each, on one set of
+       arrays whose bounds are switched in place (two-sided rows: no matrix is rebuilt). A
+       redundant row is switched off for the later tests (dropping a redundant row does not
+       change the polytope).
     5. The bounding box of the result (2·nθ small LPs).
 
     Returns (R_min, r_min, centre (n,), radius, bbox (2, n)), all in scaled units.
@@ -1029,18 +1161,16 @@ def _minimal_rows(R, r, n, counter, rng):
     alive = np.ones(k, dtype=bool)
     facet = np.zeros(k, dtype=bool)
     facet[first[clear]] = True
-    bu = rn.copy()
+    bu = rn + _REDUNDANCY_RELAX
     bl = np.full(k, -_INF)
-    sense = np.zeros(k, dtype=np.int32)
-    H0, f0 = _EYE[n], _ZEROS[n]
     for i in np.flatnonzero(~facet):
         bu[i] = _INF
         bl[i] = rn[i] + 1e-9
         counter.lps += 1
-        _, _, flag, _ = daqp.solve(H0, f0, Rn, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+        ok = _daqp_feasible(Rn, bu, bl, 0, n)[0]  # "feasible" keeps the row: safe
         bl[i] = -_INF
-        if flag == 1:
-            bu[i] = rn[i]  # a facet: restore
+        if ok:
+            bu[i] = rn[i] + _REDUNDANCY_RELAX  # a facet: restore
         else:
             alive[i] = False  # redundant: stays switched off
     Rm, rm = Rn[alive], rn[alive]
@@ -1165,15 +1295,78 @@ class _Finalised:
         )
 
 
-def _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter):
-    """Redundancy removal, bounding box, Chebyshev ball and law of the newly kept regions."""
+def _known_redundant(nrm, act, ids, Kinv, state):
+    """Rows of a kept region that the exploration has already shown to be redundant.
+
+    A facet of region A is contained in the region of a neighbouring active set, with the same
+    v and multipliers: on the facet λ_i = 0 the set A minus {i}; on the facet slack_j = 0 the set
+    A ∪ {j} or, when that fails LICQ (M_j = Σ α_k M_k over A), a swap (A ∪ {j}) minus {k} for some
+    k with α_k > 0 (the ratio test of the multiplier segment). So a row is redundant when
+    those neighbours were all found empty (with the _TOUCH relaxation), or when j cannot be
+    active together with A at all (pair pruning). Rows not decided here go to the LP tests.
+
+    Returns a bool array over the rows (True: redundant).
+    """
+    m = nrm.M.shape[0]
+    visited = state["visited"]
+    possible, compat = state["possible"], state["compat"]
+    mask = 0
+    allowed = possible
+    for i in act:
+        mask |= 1 << i
+        allowed &= compat[i]
+    act_a = np.asarray(act, dtype=np.int64)
+    drop = np.zeros(len(ids), dtype=bool)
+    for p, code in enumerate(ids):
+        if code < 0:
+            continue
+        if code < m:
+            drop[p] = visited.get(mask & ~(1 << int(code))) == _EMPTY
+            continue
+        j = int(code) - m
+        if not (allowed >> j) & 1:
+            drop[p] = True  # j is never active together with all of A
+            continue
+        sup = mask | (1 << j)
+        st = visited.get(sup)
+        if st == _EMPTY:
+            drop[p] = True
+        elif st == _LICQ and len(act):
+            alpha = Kinv @ nrm.MM[act_a, j]
+            pos = np.flatnonzero(alpha > 1e-12)
+            if len(pos) and all(visited.get(sup & ~(1 << int(act_a[k]))) == _EMPTY for k in pos):
+                drop[p] = True
+    return drop
+
+
+def _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0):
+    """Redundancy removal, bounding box, Chebyshev ball and law of the newly kept regions.
+
+    ``progress`` is called as ``progress(regions_found, regions_left_to_clean, elapsed_s)``.
+    """
     n = fin.n
     rng = np.random.default_rng(12345)
     kept = state["kept"]
-    for _, act, _ in kept[fin.done :]:
-        Lk = _licq_factor(nrm, act) if act else None
-        R, r, _ = _region_rows(nrm, act, Lk)
-        Rm, rm, cc, rad, bbox = _minimal_rows(R, r, n, counter, rng)
+    last = time.perf_counter()
+    for pos, (_, act, _) in enumerate(kept[fin.done :], start=fin.done):
+        now = time.perf_counter()
+        if now - last >= 0.2:
+            last = now
+            if progress is not None:
+                progress(len(kept), len(kept) - pos, now - t0)
+            if time_limit is not None and now - t0 > time_limit:
+                raise BuildLimitError(
+                    f"mpQP build stopped at the time limit of {time_limit:g} s while cleaning "
+                    f"up regions ({len(kept)} found, {len(kept) - pos} left to clean)"
+                )
+        Kinv = _licq_factor(nrm, act) if act else None
+        R, r, _, ids = _region_rows(nrm, act, Kinv, with_ids=True)
+        if _USE_EXPLORATION_CERTIFICATES:
+            drop = _known_redundant(nrm, act, ids, Kinv, state)
+        else:
+            drop = np.zeros(len(r), dtype=bool)
+        state["rows_known_redundant"] += int(drop.sum())
+        Rm, rm, cc, rad, bbox = _minimal_rows(R[~drop], r[~drop], n, counter, rng)
         fin.R.append(Rm)
         fin.r.append(rm)
         fin.acts.append(act)

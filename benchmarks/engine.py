@@ -1,0 +1,181 @@
+"""Benchmark of the mpQP region engine on the study's problem and its cart-bounded variants.
+
+Prints one row per problem: constraint rows, regions, LPs, QPs, candidates, build seconds, and
+(with ``--verify N``) the largest |z_explicit - z_QP| over N random states against daqp on the
+least-distance form (see tests/test_mpqp.py for the reference), plus the number of feasible
+states that no region contains.
+
+Usage::
+
+    python benchmarks/engine.py            # the study (Nu = 3, 5, 8), cart bound on 5..80 steps
+    python benchmarks/engine.py --big      # also the cart bound on steps 1..149 (304 rows)
+    python benchmarks/engine.py --only 20 --verify 5000
+
+The plant is ``dipctl.plant.linearize(PlantParameters())`` when that module is available,
+otherwise the rounded matrices from the engine brief (``--brief-matrices`` forces those).
+Box: |cart| ≤ 0.5, |θ1|, |θ2| ≤ 0.5, |cart vel| ≤ 2, |θ̇1|, |θ̇2| ≤ 5; tol = 1e-6 (scaled box).
+BLAS is limited to one thread inside the engine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import daqp
+import numpy as np
+import scipy.linalg as sla
+
+from dipctl.mpqp import BuildLimitError, solve_mpqp
+
+BRIEF_AC = np.array(
+    [
+        [0, 0, 0, 1, 0, 0],
+        [0, 0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 0, 1],
+        [0, -8.2762, 0.9197, -0.0066, 0.0105, -0.0037],
+        [0, 71.738, -27.590, 0.0166, -0.0983, 0.1104],
+        [0, -82.782, 68.064, -0.0056, 0.1104, -0.2760],
+    ]
+)
+BRIEF_BC = np.array([0, 0, 0, 2.1875, -5.5170, 1.8750])
+BOX = np.array([0.5, 0.5, 0.5, 2.0, 5.0, 5.0])
+
+
+def plant_matrices(brief=False):
+    """Continuous (Ac, Bc) and where they come from."""
+    if not brief:
+        try:
+            from dipctl.plant import PlantParameters, linearize
+
+            Ac, Bc = linearize(PlantParameters())
+            return np.asarray(Ac, float), np.asarray(Bc, float).reshape(-1), "dipctl.plant"
+        except Exception:  # the plant module is someone else's and may not be there yet
+            pass
+    return BRIEF_AC, BRIEF_BC, "brief"
+
+
+def study_problem(Ac, Bc, Nu=3, N=150, cart_steps=0, Ts=0.005):
+    """Condensed MPC QP: ½UᵀHU + xᵀFᵀU, GU ≤ W + Sx; hold tail; |u| ≤ 12; |cart_k| ≤ 0.5."""
+    big = np.zeros((7, 7))
+    big[:6, :6] = Ac * Ts
+    big[:6, 6] = Bc * Ts
+    e = sla.expm(big)
+    A, B = e[:6, :6], e[:6, 6:7]
+    Q = np.diag([1, 0.375 / (2 * np.pi) ** 2, 0.375 / (2 * np.pi) ** 2, 0, 0, 0])
+    R = np.array([[1 / 144]])
+    P = sla.solve_discrete_are(A, B, Q, R)
+    Ak, Gam = np.eye(6), np.zeros((6, Nu))
+    H, F = np.zeros((Nu, Nu)), np.zeros((Nu, 6))
+    Gc, Sc = [], []
+    for k in range(N):
+        Ek = np.zeros((1, Nu))
+        Ek[0, min(k, Nu - 1)] = 1
+        H += Gam.T @ Q @ Gam + Ek.T @ R @ Ek
+        F += Gam.T @ Q @ Ak
+        if 1 <= k <= cart_steps:
+            Gc += [Gam[0], -Gam[0]]
+            Sc += [-Ak[0], Ak[0]]
+        Gam = A @ Gam + B @ Ek
+        Ak = A @ Ak
+    H = 2 * (H + Gam.T @ P @ Gam)
+    F = 2 * (F + Gam.T @ P @ Ak)
+    H = 0.5 * (H + H.T)
+    G = np.vstack([np.eye(Nu), -np.eye(Nu)] + ([np.array(Gc)] if Gc else []))
+    W = np.concatenate([np.full(2 * Nu, 12.0), np.full(len(Gc), 0.5)])
+    S = np.vstack([np.zeros((2 * Nu, 6))] + ([np.array(Sc)] if Sc else []))
+    return H, F, G, W, S, -BOX, BOX
+
+
+def verify(part, n, seed=0):
+    """(max |Δz| over feasible states, feasible states in no region, infeasible ones in one)."""
+    rng = np.random.default_rng(seed)
+    th = rng.uniform(part.lower, part.upper, size=(n, part.ntheta))
+    H, F, G, W, S = part.H, part.F, part.G, part.W, part.S
+    L = np.linalg.cholesky(H)
+    Mi = sla.solve_triangular(L, G.T, lower=True).T
+    nr = np.linalg.norm(Mi, axis=1)
+    nz = H.shape[0]
+    ze = part.evaluate(th)
+    worst, missed, extra = 0.0, 0, 0
+    for k in range(n):
+        q = F @ th[k]
+        Lq = sla.solve_triangular(L, q, lower=True)
+        bb = (W + S @ th[k] + Mi @ Lq) / nr
+        x, _, flag, info = daqp.solve(
+            np.eye(nz),
+            np.zeros(nz),
+            Mi / nr[:, None],
+            bb,
+            np.full(len(bb), -1e30),
+            np.zeros(len(bb), dtype=np.int32),
+            primal_tol=1e-12,
+        )
+        if flag != 1:
+            extra += int(not np.isnan(ze[k, 0]))
+            continue
+        if np.isnan(ze[k, 0]):
+            missed += 1
+            continue
+        # z from daqp's active set by a null-space KKT solve (accurate on this ill-conditioned H).
+        act = np.flatnonzero(np.asarray(info["lam"]) > 0)
+        kk = len(act)
+        if kk == 0:
+            z = -np.linalg.solve(H, q)
+        else:
+            Qm, Rm = np.linalg.qr(G[act].T, mode="complete")
+            Y, Nn = Qm[:, :kk], Qm[:, kk:]
+            zY = Y @ np.linalg.solve(Rm[:kk, :kk].T, W[act] + S[act] @ th[k])
+            z = zY if kk == nz else zY - Nn @ np.linalg.solve(Nn.T @ H @ Nn, Nn.T @ (H @ zY + q))
+        worst = max(worst, float(np.abs(z - ze[k]).max()))
+    return worst, missed, extra
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--big", action="store_true", help="include the 304-row problem")
+    ap.add_argument("--only", type=int, default=None, help="only the cart bound on K steps")
+    ap.add_argument("--verify", type=int, default=0, help="random states to verify (0: none)")
+    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--time-limit", type=float, default=1800.0)
+    ap.add_argument("--brief-matrices", action="store_true")
+    args = ap.parse_args(argv)
+    Ac, Bc, source = plant_matrices(args.brief_matrices)
+    cases = []
+    if args.only is None:
+        cases += [(f"study Nu={nu}", nu, 0) for nu in (3, 5, 8)]
+        steps = [5, 10, 20, 40, 80] + ([149] if args.big else [])
+    else:
+        steps = [args.only]
+    cases += [(f"Nu=3, cart 1..{k}", 3, k) for k in steps]
+    print(f"plant: {source}; box ±{BOX.tolist()}; tol {args.tol:g} (scaled box); N = 150")
+    head = (
+        f"{'problem':<22}{'rows':>6}{'regions':>9}{'LPs':>10}{'QPs':>6}{'cands':>9}{'build s':>9}"
+    )
+    if args.verify:
+        head += f"{'max|dz|':>11}{'missed':>8}"
+    print(head)
+    for name, nu, k in cases:
+        H, F, G, W, S, lo, hi = study_problem(Ac, Bc, Nu=nu, cart_steps=k)
+        t0 = time.perf_counter()
+        try:
+            part = solve_mpqp(H, F, G, W, S, lo, hi, tol=args.tol, time_limit=args.time_limit)
+        except BuildLimitError as exc:
+            print(f"{name:<22}{G.shape[0]:>6}  {exc}")
+            continue
+        dt = time.perf_counter() - t0
+        st = part.stats
+        line = (
+            f"{name:<22}{G.shape[0]:>6}{part.n_regions:>9}{st['lps']:>10}{st['qps']:>6}"
+            f"{st['candidates']:>9}{dt:>9.2f}"
+        )
+        if args.verify:
+            worst, missed, extra = verify(part, args.verify)
+            line += f"{worst:>11.2e}{missed + extra:>8}"
+        print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
