@@ -1,0 +1,333 @@
+"""Tests of the command line through typer's CliRunner: exit codes, JSON documents, messages."""
+
+import csv
+import json
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+import dipctl
+from dipctl.cli import app
+from dipctl.metrics import METRIC_KEYS
+from dipctl.scenario import packaged_scenario_dir, read_yaml
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def stdout_of(result):
+    return result.stdout
+
+
+def stderr_of(result):
+    try:
+        return result.stderr
+    except ValueError:  # older click: stderr mixed into output
+        return result.output
+
+
+def strict_json(text):
+    """Parse exactly one JSON document; NaN/Infinity are errors."""
+
+    def no_constant(name):
+        raise ValueError(f"non-JSON constant {name} in the output")
+
+    return json.loads(text, parse_constant=no_constant)
+
+
+def scenario_text(changes: dict, base="paper-case1") -> str:
+    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    for path, value in changes.items():
+        *parents, last = path.split(".")
+        node = data
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+@pytest.fixture
+def short(tmp_path):
+    """case 1 for 0.5 s with lqr and mpc."""
+    path = tmp_path / "short.yaml"
+    path.write_text(scenario_text({"name": "short", "simulation.duration": 0.5,
+                                   "controllers": ["lqr", "mpc"]}))
+    return path
+
+
+@pytest.fixture
+def bad(tmp_path, monkeypatch):
+    """An invalid scenario with two problems, under a short relative name."""
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: bad\nplant:\n  cart_mass: -0.4\n  link1_length: 0\n")
+    return "bad.yaml"
+
+
+def assert_no_traceback(result):
+    assert "Traceback" not in result.output
+    assert "Traceback" not in stdout_of(result)
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+
+
+def test_version():
+    r = invoke("--version")
+    assert r.exit_code == 0
+    assert r.stdout.strip() == f"dipctl {dipctl.__version__}"
+
+
+def test_compare_json(short):
+    r = invoke("compare", short, "--json")
+    assert r.exit_code == 0, r.output
+    doc = strict_json(r.stdout)
+    assert doc["dipctl_version"] == dipctl.__version__
+    assert doc["scenario"] == "short"
+    assert set(doc["controllers"]) == {"lqr", "mpc"}
+    for name in ("lqr", "mpc"):
+        metrics = doc["controllers"][name]["metrics"]
+        assert set(METRIC_KEYS) <= set(metrics)
+        for key in ("cart_peak_m", "theta1_peak_deg", "u_peak"):
+            assert isinstance(metrics[key], float) and metrics[key] > 0
+    # 0.5 s is too short to stabilise: a metric with no value is null, not NaN
+    assert doc["controllers"]["lqr"]["metrics"]["stabilized"] is False
+
+
+def test_compare_tables(short):
+    r = invoke("compare", short)
+    assert r.exit_code == 0, r.output
+    assert "lqr" in r.stdout and "mpc" in r.stdout and "cart peak" in r.stdout
+
+
+def test_simulate_writes_h5_and_csv(short, tmp_path):
+    h5 = tmp_path / "run.h5"
+    r = invoke("simulate", short, "--controller", "lqr", "--out", h5, "--json")
+    assert r.exit_code == 0, r.output
+    doc = strict_json(r.stdout)
+    assert set(METRIC_KEYS) <= set(doc["controllers"]["lqr"]["metrics"])
+    with h5py.File(h5, "r") as f:
+        x = f["lqr/x"][...]
+        assert x.shape == (101, 6) and f["lqr/u"].shape == (100,) and f["lqr/t"].shape == (101,)
+        assert np.allclose(x[0, :3], [0.02, np.radians(5), np.radians(5)])
+    out = tmp_path / "run.csv"
+    r = invoke("simulate", short, "--controller", "lqr", "--out", out)
+    assert r.exit_code == 0, r.output
+    rows = list(csv.reader(out.open()))
+    assert rows[0][:2] == ["controller", "t"] and "u" in rows[0]
+    assert len(rows) == 1 + 101
+    assert float(rows[1][rows[0].index("t")]) == 0.0
+
+
+def test_simulate_bad_out_extension(short, tmp_path):
+    r = invoke("simulate", short, "--out", tmp_path / "run.txt")
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+
+
+def test_invalid_scenario_lines(bad):
+    r = invoke("compare", bad)
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+    lines = stderr_of(r).strip().splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("bad.yaml:3: plant.cart_mass: ")
+    assert lines[1].startswith("bad.yaml:4: plant.link1_length: ")
+    assert r.stdout == ""
+
+
+def test_invalid_scenario_json(bad):
+    r = invoke("compare", bad, "--json")
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+    doc = strict_json(r.stdout)
+    assert doc["dipctl_version"] == dipctl.__version__
+    assert doc["error"]["code"] == 2
+    msg = doc["error"]["message"].splitlines()
+    assert msg[0].startswith("bad.yaml:3: plant.cart_mass: ")
+    assert msg[1].startswith("bad.yaml:4: plant.link1_length: ")
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: cli._fail prints through a rich Console that wraps "
+                   "at 80 columns, so a long FILE:LINE: message is split over several lines")
+def test_invalid_scenario_long_path_is_one_line_per_problem(tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")  # an ordinary terminal (and rich's default when piped)
+    path = tmp_path / ("a-rather-long-scenario-file-name-" * 2 + ".yaml")
+    path.write_text("name: bad\nplant:\n  cart_mass: -0.4\n")
+    r = invoke("validate", path)
+    assert r.exit_code == 2
+    lines = stderr_of(r).strip().splitlines()
+    assert lines == [f"{path}:3: plant.cart_mass: must be greater than 0, got -0.4"]
+
+
+def test_missing_file(tmp_path):
+    r = invoke("compare", tmp_path / "nope.yaml")
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+    assert "nope.yaml" in stderr_of(r)
+    r = invoke("validate", tmp_path / "nope.yaml", "--json")
+    assert r.exit_code == 2
+    assert strict_json(r.stdout)["error"]["code"] == 2
+
+
+def test_unknown_controller(short):
+    r = invoke("simulate", short, "--controller", "pid")
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+    assert "pid" in stderr_of(r)
+    r = invoke("simulate", short, "--controller", "pid", "--json")
+    assert r.exit_code == 2
+    assert strict_json(r.stdout)["error"]["code"] == 2
+
+
+def test_unknown_controller_in_scenario(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pid.yaml").write_text("name: pid\ncontrollers: [lqr, pid]\n")
+    r = invoke("compare", "pid.yaml")
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+    lines = stderr_of(r).strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("pid.yaml:2: controllers")
+
+
+def test_validate(short, bad):
+    r = invoke("validate", short.resolve())
+    assert r.exit_code == 0, r.output
+    r = invoke("validate", short.resolve(), "--json")
+    assert strict_json(r.stdout)["valid"] is True
+    r = invoke("validate", bad)
+    assert r.exit_code == 2
+    assert_no_traceback(r)
+
+
+def test_schema():
+    r = invoke("schema")
+    assert r.exit_code == 0
+    doc = strict_json(r.stdout)
+    assert "properties" in doc
+    assert {"plant", "mpc", "simulation", "controllers"} <= set(doc["properties"])
+
+
+# -- explicit MPC ---------------------------------------------------------------------------
+BUILD_KEYS = {"scenario", "regions", "box", "tolerance", "constraints", "lps", "build_seconds",
+              "cache_hit", "cache_file", "lqr_gain"}
+
+
+def test_build_regions_then_cache_hit_then_verify(tmp_path):
+    cache = tmp_path / "cache"
+    r1 = invoke("build-regions", "paper-case1", "--cache-dir", cache, "--json")
+    assert r1.exit_code == 0, r1.output
+    d1 = strict_json(r1.stdout)
+    assert BUILD_KEYS <= set(d1)
+    assert d1["scenario"] == "paper-case1"
+    assert d1["regions"] >= 15
+    assert d1["cache_hit"] is False
+    assert d1["constraints"] == 6 and d1["lps"] > 0 and d1["build_seconds"] > 0
+    assert len(d1["lqr_gain"]) == 6
+    np.testing.assert_allclose(d1["lqr_gain"],
+                               dipctl.lqr_gain(dipctl.load_scenario("paper-case1"))[0])
+    assert len(d1["box"]["lower"]) == 6 and len(d1["box"]["upper"]) == 6
+    assert (cache / d1["cache_file"].split("/")[-1]).is_file()
+
+    r2 = invoke("build-regions", "paper-case1", "--cache-dir", cache, "--json")
+    assert r2.exit_code == 0, r2.output
+    d2 = strict_json(r2.stdout)
+    assert d2["cache_hit"] is True
+    assert d2["build_seconds"] == d1["build_seconds"]
+    assert d2["load_seconds"] is not None and d2["load_seconds"] >= 0
+    assert d2["cache_file"] == d1["cache_file"] and d2["regions"] == d1["regions"]
+
+    r3 = invoke("verify", "paper-case1", "--cache-dir", cache, "--samples", 300, "--json")
+    assert r3.exit_code == 0, r3.output
+    d3 = strict_json(r3.stdout)
+    assert d3["ok"] is True
+    assert d3["max_du"] < 1e-6
+    assert d3["states"] >= 300
+
+    # the cache commands
+    r = invoke("cache", "list", "--cache-dir", cache, "--json")
+    assert r.exit_code == 0, r.output
+    entries = strict_json(r.stdout)["entries"]
+    assert len(entries) == 1 and entries[0]["ok"] is True
+    key = entries[0]["key"]
+    assert d1["cache_file"].endswith(f"{key}.h5")
+    r = invoke("cache", "info", key, "--cache-dir", cache, "--json")
+    assert r.exit_code == 0, r.output
+    info = strict_json(r.stdout)
+    assert info["key"] == key and info["regions"] == d1["regions"]
+    assert info["provenance"]["scenario"] == "paper-case1"
+    r = invoke("cache", "info", "0" * 32, "--cache-dir", cache, "--json")
+    assert r.exit_code == 2 and strict_json(r.stdout)["error"]["code"] == 2
+    r = invoke("cache", "clear", "--cache-dir", cache, "--json")
+    assert r.exit_code == 0, r.output
+    assert strict_json(r.stdout)["removed_files"] == 1
+    assert list(cache.glob("*.h5")) == []
+    r = invoke("cache", "list", "--cache-dir", cache, "--json")
+    assert strict_json(r.stdout)["entries"] == []
+
+
+def test_compare_with_empc(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIPCTL_CACHE_DIR", str(tmp_path / "cache"))
+    path = tmp_path / "three.yaml"
+    path.write_text(scenario_text({"name": "three", "simulation.duration": 0.5,
+                                   "controllers": ["lqr", "mpc", "empc"]}))
+    r = invoke("compare", path, "--json")
+    assert r.exit_code == 0, r.output
+    doc = strict_json(r.stdout)
+    assert set(doc["controllers"]) == {"lqr", "mpc", "empc"}
+    empc = doc["controllers"]["empc"]["metrics"]
+    assert empc["outside_partition_steps"] == 0
+    assert set(METRIC_KEYS) <= set(empc)
+    mpc = doc["controllers"]["mpc"]["metrics"]
+    # same QP, same plant: the explicit and online MPC give the same closed loop
+    assert empc["cart_peak_m"] == pytest.approx(mpc["cart_peak_m"], abs=1e-6)
+    assert list((tmp_path / "cache").glob("*.h5"))
+
+
+def test_build_regions_limit(tmp_path):
+    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2)
+    assert r.exit_code == 1
+    assert_no_traceback(r)
+    err = stderr_of(r)
+    assert "max_regions" in err or "regions" in err
+    assert list(tmp_path.glob("*.h5")) == []  # nothing cached
+    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2,
+               "--json")
+    assert r.exit_code == 1
+    doc = strict_json(r.stdout)
+    assert doc["error"]["code"] == 1 and len(doc["error"]["message"].splitlines()) == 1
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: cli._fail prints through a rich Console that wraps "
+                   "at 80 columns: the build-limit message comes out on two lines")
+def test_build_regions_limit_one_line(tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2)
+    assert r.exit_code == 1
+    assert len(stderr_of(r).strip().splitlines()) == 1
+
+
+# -- unexpected failures ---------------------------------------------------------------------
+def test_unexpected_exception_one_line_and_debug(short, monkeypatch):
+    import dipctl.simulation
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("boom\nsecond line")
+
+    monkeypatch.setattr(dipctl.simulation, "simulate", boom)
+    r = invoke("compare", short)
+    assert r.exit_code == 1
+    assert_no_traceback(r)
+    assert stderr_of(r).strip().splitlines() == ["error: RuntimeError: boom"]
+    r = invoke("compare", short, "--json")
+    assert r.exit_code == 1
+    doc = strict_json(r.stdout)
+    assert doc["error"] == {"code": 1, "message": "error: RuntimeError: boom"}
+    r = invoke("--debug", "compare", short)
+    assert r.exit_code == 1
+    assert "Traceback" in stderr_of(r)
+    assert "boom" in stderr_of(r)
