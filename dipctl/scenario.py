@@ -827,6 +827,12 @@ class Scenario(_Model):
     controllers: tuple[ControllerName, ...] = Field(
         ("lqr", "mpc", "empc"), min_length=1, description="controllers to run, unique"
     )
+    expectations: tuple[Text, ...] = Field(
+        (),
+        description="checks on the metrics, 'OPERAND OP OPERAND' with operands CONTROLLER.METRIC "
+        "(controllers of this scenario, or verify), numbers or true/false and OP one of "
+        "< <= == >= > (e.g. 'empc.cart_peak_m <= lqr.cart_peak_m')",
+    )
 
     _source: str = PrivateAttr("<python>")
     _lines: dict = PrivateAttr(default_factory=dict)
@@ -843,6 +849,22 @@ class Scenario(_Model):
             _fail(problems)
         return value
 
+    @field_validator("expectations")
+    @classmethod
+    def _check_expectations(cls, value, info: ValidationInfo):
+        from dipctl.expectations import ExpectationSyntaxError, check_expectation
+
+        controllers = info.data.get("controllers")  # None when they are invalid themselves
+        problems = []
+        for i, text in enumerate(value):
+            try:
+                check_expectation(text, controllers)
+            except ExpectationSyntaxError as exc:
+                problems.append(((i,), f"{exc} (in {text!r})"))
+        if problems:
+            _fail(problems)
+        return value
+
     @model_validator(mode="after")
     def _check_duration(self):
         if self.simulation.duration < self.sample_time:
@@ -855,6 +877,17 @@ class Scenario(_Model):
     def source(self) -> str:
         """The file this scenario was read from (``"<python>"`` if built in code)."""
         return self._source
+
+    def parsed_expectations(self) -> list:
+        """The expectations, parsed (see :mod:`dipctl.expectations`).
+
+        Returns
+        -------
+        list of dipctl.expectations.Expectation
+        """
+        from dipctl.expectations import check_expectation
+
+        return [check_expectation(text, self.controllers) for text in self.expectations]
 
     def plant_parameters(self) -> PlantParameters:
         """The plant parameters as the dataclass the dynamics use."""

@@ -628,7 +628,7 @@ def test_json_schema():
     assert isinstance(schema, dict)
     assert set(schema["properties"]) == {
         "name", "description", "plant", "sample_time", "weights", "mpc", "regions",
-        "simulation", "controllers"}
+        "simulation", "controllers", "expectations"}
     assert schema["required"] == ["name"]
     assert schema["additionalProperties"] is False
     import json
@@ -715,4 +715,6 @@ def test_examples_in_the_format_reference_are_valid():
     for block in blocks:
         parse_scenario(block.split("```")[0], source=str(doc))
     case4 = parse_scenario(blocks[0].split("```")[0])
-    assert case4.model_dump() == load_scenario("paper-case4").model_dump()
+    # The example leaves out the study's expectations (tested in tests/test_expectations.py).
+    assert (case4.model_dump(exclude={"expectations"})
+            == load_scenario("paper-case4").model_dump(exclude={"expectations"}))

@@ -72,3 +72,13 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
   disturbances: []           # none in this case
 
 controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
+
+# What the study claims for this case (section 6). They are checked by `dipctl compare` and shown
+# with the results; they fail where our reproduction differs from the study (its formulation is
+# slow to settle). Without --check a failed expectation does not change the exit code.
+expectations:
+  - empc.stabilized == true                     # the explicit MPC stabilises the pendulum
+  - empc.cart_limit_held == true                # |cart| <= 0.5 m throughout
+  - empc.u_peak <= 12                           # N, the input bound (eq. 39b)
+  - empc.cart_peak_m <= lqr.cart_peak_m         # eMPC moves the cart less than LQR
+  - empc.cart_settling_s <= lqr.cart_settling_s # and settles faster
