@@ -429,7 +429,7 @@ def test_an_input_error_anywhere_wins_over_a_failed_check(tmp_path, cache_dir):
     code, out, err = _compare([good, bad, "--check", "--junit", str(junit),
                                "--cache-dir", str(cache_dir)])
     assert code == 2
-    assert f"{bad}:4: expectations.0: unknown metric 'cart_peak' of lqr" in out + err
+    assert f"{bad}:4: expectations.0: unknown metric 'cart_peak' of lqr" in _flat(out + err)
     assert not junit.exists()  # nothing ran
 
 
@@ -444,12 +444,17 @@ def test_malformed_expectations_exit_2_naming_file_and_line(tmp_path, text, reas
                                        f"  - {json.dumps(text)}\n")
     code, out, err = _compare([path, "--check"])
     assert code == 2
-    lines = [line for line in (out + err).splitlines() if line.strip()]
-    assert len(lines) == 1, lines
-    assert lines[0].startswith(f"{path}:4: expectations.0: ") and reason in lines[0]
+    text = _flat(out + err)
+    assert text.startswith(f"{path}:4: expectations.0: ") and reason in text, text
+    assert text.count(path) == 1  # one problem
+
+
+def _flat(text: str) -> str:
+    """The output with every run of blanks and line breaks as one blank (undo console wrapping)."""
+    return " ".join(text.split())
 
 
 def test_a_pattern_that_matches_nothing_exits_2(tmp_path):
     code, out, err = _compare([str(tmp_path / "none-*.yaml")])
     assert code == 2
-    assert "no scenario file matches this pattern" in out + err
+    assert "no scenario file matches this pattern" in _flat(out + err)
