@@ -43,6 +43,7 @@ def strict_json(text):
 
 def scenario_text(changes: dict, base="paper-case1") -> str:
     data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    data.pop("expectations", None)  # checks of the full-length run, not of these variants
     for path, value in changes.items():
         *parents, last = path.split(".")
         node = data

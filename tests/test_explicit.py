@@ -12,7 +12,9 @@ from dipctl.scenario import load_scenario, packaged_scenario_dir, parse_scenario
 
 
 def scenario_data(base="paper-case1"):
-    return read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    data.pop("expectations", None)  # checks of the full-length run, not of these variants
+    return data
 
 
 def variant(changes: dict, base="paper-case1"):

@@ -12,6 +12,7 @@ from dipctl.scenario import packaged_scenario_dir, parse_scenario, read_yaml
 def variant(base: str, changes: dict):
     """A packaged scenario with some keys changed (dotted paths), read through parse_scenario."""
     data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    data.pop("expectations", None)  # checks of the full-length run, not of these variants
     for path, value in changes.items():
         *parents, last = path.split(".")
         node = data
