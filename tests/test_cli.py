@@ -304,12 +304,21 @@ def test_build_regions_limit(tmp_path):
 
 
 @pytest.mark.xfail(strict=True, reason="BUG: cli._fail prints through a rich Console that wraps "
-                   "at 80 columns: the build-limit message comes out on two lines")
-def test_build_regions_limit_one_line(tmp_path, monkeypatch):
+                   "at 80 columns: a long one-line error message comes out on several lines "
+                   "(seen with the --max-regions message)")
+def test_long_error_message_stays_one_line(short, monkeypatch):
+    import dipctl.simulation
+
     monkeypatch.setenv("COLUMNS", "80")
-    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2)
+    message = "a failure whose message is longer than a terminal line " * 3
+
+    def boom(*args, **kwargs):
+        raise RuntimeError(message)
+
+    monkeypatch.setattr(dipctl.simulation, "simulate", boom)
+    r = invoke("compare", short)
     assert r.exit_code == 1
-    assert len(stderr_of(r).strip().splitlines()) == 1
+    assert stderr_of(r).strip().splitlines() == [f"error: RuntimeError: {message}".strip()]
 
 
 # -- unexpected failures ---------------------------------------------------------------------
