@@ -60,8 +60,8 @@ def _fail(code: int, lines: list[str], as_json: bool) -> None:
         _emit_json({"error": {"code": code, "message": "\n".join(lines)}})
     else:
         err = _err()
-        for line in lines:
-            err.print(line, markup=False, highlight=False)
+        for line in lines:  # soft_wrap: one problem stays on one line at any terminal width
+            err.print(line, markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -236,36 +236,24 @@ def simulate(
 
 @app.command()
 def compare(
-    scenario: ScenarioArg = None,
+    scenarios: Annotated[list[str] | None, typer.Argument(
+        help="Scenario files, packaged names or glob patterns (default: paper-case1).")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Write trajectories: .h5 or .csv")]
     = None,
     cache_dir: CacheDirOpt = None,
+    junit: Annotated[Path | None, typer.Option("--junit", help="Write JUnit XML here.")] = None,
+    check: Annotated[bool, typer.Option("--check",
+                                        help="Exit 3 when an expectation fails.")] = False,
     as_json: JsonOpt = False,
 ):
-    """Run every controller of a scenario and print their metrics side by side."""
-    from dipctl.scenario import load_scenario
-    from dipctl.simulation import simulate as run_sim
+    """Run every controller of each scenario, print their metrics and check the expectations."""
+    from dipctl.expectations import compare_command
 
-    def work():
-        if out is not None and out.suffix.lower() not in (".h5", ".hdf5", ".csv"):
-            raise InputError(f"--out: {out}: extension must be .h5, .hdf5 or .csv")
-        sc = load_scenario(scenario)
-        with _BuildProgress(not as_json, "building regions") as bar:
-            results = {name: run_sim(sc, name, **_controller_options(name, cache_dir, bar))
-                       for name in sc.controllers}
-        if out is not None:
-            _write_trajectories(out, results)
-        return sc, results
-
-    sc, results = _run(as_json, work)
-    doc = {"scenario": sc.name,
-           "controllers": {n: {"metrics": r.metrics} for n, r in results.items()}}
-    if as_json:
-        _emit_json(doc)
-    else:
-        title = f"{sc.name}: {sc.description}" if sc.description else sc.name
-        _out().print(metrics_table(title, {n: r.metrics for n, r in results.items()}))
-        _out().print("⏱ timing metrics vary from run to run.", style="dim")
+    code = _run(as_json, lambda: compare_command(
+        scenarios or [], cache_dir=cache_dir, as_json=as_json, junit=junit, check=check,
+        out_console=_out(), err_console=_err(), out=out))
+    if code:
+        raise typer.Exit(code)
 
 
 # -- explicit MPC ---------------------------------------------------------------------------
