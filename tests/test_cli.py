@@ -153,10 +153,9 @@ def test_invalid_scenario_json(bad):
     assert msg[1].startswith("bad.yaml:4: plant.link1_length: ")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cli._fail prints through a rich Console that wraps "
-                   "at 80 columns, so a long FILE:LINE: message is split over several lines")
 def test_invalid_scenario_long_path_is_one_line_per_problem(tmp_path, monkeypatch):
-    monkeypatch.setenv("COLUMNS", "80")  # an ordinary terminal (and rich's default when piped)
+    """Regression: rich used to wrap error lines at the terminal width (80 when piped)."""
+    monkeypatch.setenv("COLUMNS", "80")
     path = tmp_path / ("a-rather-long-scenario-file-name-" * 2 + ".yaml")
     path.write_text("name: bad\nplant:\n  cart_mass: -0.4\n")
     r = invoke("validate", path)
@@ -289,12 +288,13 @@ def test_compare_with_empc(tmp_path, monkeypatch):
     assert list((tmp_path / "cache").glob("*.h5"))
 
 
-def test_build_regions_limit(tmp_path):
+def test_build_regions_limit(tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")  # the message is longer than a line: it must not wrap
     r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2)
     assert r.exit_code == 1
     assert_no_traceback(r)
-    err = stderr_of(r)
-    assert "max_regions" in err or "regions" in err
+    err = stderr_of(r).strip().splitlines()
+    assert len(err) == 1 and "max_regions" in err[0]
     assert list(tmp_path.glob("*.h5")) == []  # nothing cached
     r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--max-regions", 2,
                "--json")
@@ -303,9 +303,6 @@ def test_build_regions_limit(tmp_path):
     assert doc["error"]["code"] == 1 and len(doc["error"]["message"].splitlines()) == 1
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: cli._fail prints through a rich Console that wraps "
-                   "at 80 columns: a long one-line error message comes out on several lines "
-                   "(seen with the --max-regions message)")
 def test_long_error_message_stays_one_line(short, monkeypatch):
     import dipctl.simulation
 
