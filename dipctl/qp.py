@@ -143,10 +143,11 @@ class QPSolver:
             self._prox.update(u=bq)
         self._prox.solve()
         res = self._prox.results
-        ok = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        out = proxsuite.proxqp.QPSolverOutput
+        ok = res.info.status == out.PROXQP_SOLVED
         lam = np.zeros(self.m)
         lam[~self.pure] = np.maximum(res.z, 0.0)
-        return ok, np.array(res.x), lam
+        return ok, np.array(res.x), lam, res.info.status == out.PROXQP_PRIMAL_INFEASIBLE
 
     def _solve_daqp(self, b):
         Mq, bq = self.M[~self.pure], b[~self.pure]
@@ -156,7 +157,7 @@ class QPSolver:
                                       np.zeros(Mq.shape[0], dtype=np.int32))
         lam = np.zeros(self.m)
         lam[~self.pure] = np.maximum(np.asarray(info["lam"]), 0.0)
-        return flag == 1, np.asarray(v), lam
+        return flag == 1, np.asarray(v), lam, flag == -1  # daqp: -1 = primal infeasible
 
     def _polish(self, b, v, lam):
         """Solve the KKT system of the active set read off (v, lam) exactly; None if it fails."""
@@ -238,12 +239,20 @@ class QPSolver:
             return QPSolution(nan, np.zeros(self.m), np.zeros(self.m, bool), np.inf, "none",
                               "infeasible")
         order = [self.backend, "daqp" if self.backend == "proxsuite" else "proxsuite"]
+        said_infeasible = []
         for name in order:
             try:
-                ok, v, lam = (self._solve_proxsuite if name == "proxsuite"
-                              else self._solve_daqp)(b)
+                ok, v, lam, infeasible = (self._solve_proxsuite if name == "proxsuite"
+                                          else self._solve_daqp)(b)
             except Exception:  # a solver failure means: try the other one
-                ok, v, lam = False, None, None
+                ok, v, lam, infeasible = False, None, None, False
+            if infeasible:
+                said_infeasible.append(name)
+                # daqp's dual active-set method certifies infeasibility; proxsuite's verdict
+                # is checked by the other solver.
+                if name == "daqp":
+                    break
+                continue
             if v is None or not np.all(np.isfinite(v)):
                 continue
             polished = self._polish(b, v, lam)
@@ -262,8 +271,8 @@ class QPSolver:
             if z is None:  # keep the normalised solution (mapping back loses a few digits)
                 z = self.Linv.T @ (v - w)
             return QPSolution(z, lam / self.row_norm, active, res, solver, "solved")
-        # Neither solver produced an acceptable point: most likely infeasible.
-        status = "infeasible" if self._maybe_infeasible(b) else "failed"
+        # No acceptable point: infeasible if a solver said so (or an LP shows it), else failed.
+        status = ("infeasible" if said_infeasible or self._maybe_infeasible(b) else "failed")
         return QPSolution(nan, np.zeros(self.m), np.zeros(self.m, bool), np.inf, "none", status)
 
     def _maybe_infeasible(self, b) -> bool:
