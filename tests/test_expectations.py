@@ -291,8 +291,10 @@ def test_globs_expand_sorted_and_an_empty_pattern_is_an_input_error(tmp_path):
     assert "not found" in info.value.problems[1]
 
 
-def test_packaged_scenarios_still_list_only_the_paper_cases():
-    assert [p.stem for p in packaged_scenarios()] == [f"paper-case{i}" for i in range(1, 5)]
+def test_packaged_scenarios_do_not_list_the_ci_examples():
+    names = [p.stem for p in packaged_scenarios()]
+    assert [n for n in names if n.startswith("paper-")] == [f"paper-case{i}" for i in range(1, 5)]
+    assert not {p.stem for p in CI_EXAMPLE.glob("*.yaml")} & set(names)
 
 
 def test_shipped_scenarios_have_valid_expectations():

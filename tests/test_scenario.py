@@ -301,9 +301,11 @@ def test_duplicate_keys_in_a_flow_mapping(tmp_path):
 def test_missing_file(tmp_path):
     missing = tmp_path / "nope.yaml"
     problems = problems_of(missing)
+    names = ", ".join(p.stem for p in packaged_scenarios())
+    assert "paper-case1, paper-case2, paper-case3, paper-case4" in names
     assert problems == [
         f"{missing}:0: file: not found: no such file, nor a packaged scenario "
-        f"(packaged: paper-case1, paper-case2, paper-case3, paper-case4)"
+        f"(packaged: {names})"
     ]
 
 
@@ -647,9 +649,12 @@ CASES = {
 }
 
 
-def test_packaged_scenarios_are_the_four_case_studies():
-    assert [p.name for p in packaged_scenarios()] == [f"{name}.yaml" for name in CASES]
+def test_packaged_scenarios_include_the_four_case_studies_and_all_load():
+    names = [p.stem for p in packaged_scenarios()]
+    assert [n for n in names if n.startswith("paper-")] == list(CASES)
     assert packaged_scenario_dir().is_dir()
+    for path in packaged_scenarios():
+        assert load_scenario(path).name == path.stem
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -676,7 +681,10 @@ def test_packaged_scenario_loads_with_the_study_formulation(name):
 
 
 def test_packaged_scenarios_write_every_section():
+    # The study's cases (and their both-constraints variants) double as format examples.
     for path in packaged_scenarios():
+        if not path.stem.startswith(("paper-", "both-constraints-")):
+            continue
         data = read_yaml(path.read_text(encoding="utf-8")).data
         assert set(data) == set(Scenario.model_fields), path.name
         for section in ("plant", "mpc", "regions", "simulation"):

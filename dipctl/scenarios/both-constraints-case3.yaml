@@ -1,0 +1,80 @@
+# Both constraints (issue: beyond the study). Case study 3 (study section 6, Fig. 6)
+# The study's own formulation: Table 1 plant, Ts = 5 ms, Bryson weights (eq. 36-38), N = 150,
+# Nu = 3, input bound |u| <= 12 only (eq. 39b; the cart bound 39a is left out, as in the study).
+# Every section is written out so that this file doubles as an example of the format
+# (docs/scenario-format.md). Units: SI; angles in rad unless the key ends in _deg.
+
+name: both-constraints-case3
+description: >-
+  Both constraints (|u| <= 12 and |cart| <= 0.5 m on the prediction, hard).
+  Case study 3 (study section 6, Fig. 6):
+  stabilise from x0 = [0.05 m, 3 deg, -2 deg, 0, 0, 0].
+
+plant:                       # study section 2, Table 1
+  cart_mass: 0.4             # m (kg)
+  link1_mass: 0.2            # m1, lower link (kg)
+  link2_mass: 0.2            # m2, upper link (kg)
+  link1_length: 0.5          # L1 (m); uniform rod, centre of mass at L1/2
+  link2_length: 0.5          # L2 (m)
+  cart_friction: 0.003       # v1 (N s/m)
+  link1_damping: 0.002       # v2 (N m s/rad)
+  link2_damping: 0.002       # v3 (N m s/rad)
+  gravity: 9.81              # g (m/s^2)
+  damping: absolute          # link damping on the absolute angle rates, as in the study's eq. 18
+
+sample_time: 0.005           # Ts (s): "sampled at a rate of 5 ms" (section 5)
+
+weights:                     # Bryson's rule, eq. 36-37:
+                             #   q_i = beta_i^2 / x_i,max^2, r = gamma^2 / u_max^2
+  bryson:
+    state_max:               # x_i,max (section 5)
+      cart: 0.5              # m
+      theta1_deg: 360        # deg (2 pi rad)
+      theta2_deg: 360        # deg (2 pi rad)
+    state_share:             # beta_i^2, summing to 1 (eq. 37); velocities and rates get 0
+      cart: 0.25
+      theta1: 0.375
+      theta2: 0.375
+    input_max: 12            # u_max (N; the study says 12 V and applies it as a force)
+    input_share: 1.0         # gamma^2
+  # => Q = diag(1, 0.0095, 0.0095, 0, 0, 0) (the study rounds to 0.01, eq. 38), R = 1/144
+
+mpc:                         # section 5
+  horizon: 150               # N (steps of Ts)
+  control_horizon: 3         # Nu (free moves)
+  tail: hold                 # inputs after Nu hold the last free move
+  input_bounds: [-12, 12]    # N, eq. 39b
+  tail_input_bounds: false   # (only meaningful for tail: lqr)
+  cart_bounds: [-0.5, 0.5]   # eq. 39a, hard, on every predicted state k = 1..N (the study dropped it)
+  cart_bound_steps: null     # (all predicted steps if cart_bounds were given)
+  cart_constraint: hard      # hard: the law is defined only where the QP is feasible
+  soft_penalty: 1.0e4        # (unused without a soft cart bound)
+
+regions:                     # explicit partition (the study reports 19 regions)
+  box:                       # b means [-b, b]
+    cart: 0.5                # m
+    theta1: 0.5              # rad
+    theta2: 0.5              # rad
+    cart_velocity: 2         # m/s
+    theta1_rate: 5           # rad/s
+    theta2_rate: 5           # rad/s
+  tolerance: 1.0e-6          # drop thinner regions (Chebyshev radius, box scaled to [-1, 1])
+  max_regions: 100000        # stop the build beyond this many regions
+  time_limit: 600            # s
+  outside: lqr               # outside the partition: saturated LQR
+
+simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
+  duration: 10.0             # s
+  substeps: 1                # RK4 sub-steps per sample
+  initial_state:             # x(0); components not given are 0
+    cart: 0.05               # m
+    theta1_deg: 3            # deg
+    theta2_deg: -2           # deg
+  disturbances: []           # none in this case
+
+controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
+
+# Checked by `dipctl compare`: the law stays within the input bound and equals the online QP.
+expectations:
+  - empc.u_peak <= 12
+  - verify.max_du <= 1e-6
