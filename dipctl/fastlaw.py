@@ -56,8 +56,8 @@ class _Block:
         Rows per region after padding (a multiple of 8).
     M : ndarray, shape (k*P + k, ntheta)
         Rows ``k*P`` of region inequalities (``A``), then ``k`` u0 law rows (``law_F[:, 0]``).
-    MT : ndarray, shape (ntheta, k*P + k)
-        ``M`` transposed, contiguous (for the batched product ``X @ MT``).
+    AT : ndarray, shape (ntheta, k*P)
+        The inequality rows transposed, contiguous (for the batched product ``X @ AT``).
     bt : ndarray, shape (k*P,)
         ``b + tol`` (``+inf`` on padding rows).
     g : list of float, length k
@@ -83,7 +83,11 @@ class _Block:
         self.k, self.P, self.W = k, P, P // 8
         self.nrows = k * P
         self.M = M
-        self.MT = np.ascontiguousarray(M.T)
+        self.AT = np.ascontiguousarray(M[: k * P].T)  # (ntheta, k*P)
+        self.F0 = np.ascontiguousarray(M[k * P :])  # (k, ntheta)
+        self.AT32 = self.AT.astype(np.float32)
+        self.row_l1 = float(np.abs(M[: k * P]).sum(axis=1).max(initial=0.0))
+        self.bt_max = float(np.abs(bt[np.isfinite(bt)]).max(initial=0.0))
         self.bt = bt
         self.g = law_g0[ids].tolist()
         self.g_arr = law_g0[ids].copy()
@@ -111,18 +115,56 @@ class _Block:
         j = int(o.argmin())
         return -1 if o[j] else j
 
-    def first_batch(self, X):
-        """Positions (-1 outside) and u0 values (NaN outside) for X of shape (n, ntheta)."""
-        S = X @ self.MT  # (n, k*P + k)
-        viol = S[:, : self.nrows] > self.bt  # (n, k*P) bool, contiguous
-        words = viol.view(np.uint64).reshape(X.shape[0], self.k, self.W)
-        o = words[:, :, 0] if self.W == 1 else np.bitwise_or.reduce(words, axis=2)
+    def _first_words(self, viol, n):
+        """First region with no flagged row, per state, and whether it has none (n,), (n,)."""
+        words = viol.view(np.uint64).reshape(n, self.k, self.W)
+        o = words[:, :, 0]
+        if self.W > 1:
+            o = o | words[:, :, 1]  # plain ORs: much cheaper than np.bitwise_or.reduce
+            for w in range(2, self.W):
+                o |= words[:, :, w]
         j = np.argmin(o, axis=1)
-        rows = np.arange(X.shape[0])
-        inside = o[rows, j] == 0
-        u = S[rows, self.nrows + j] + self.g_arr[j]
+        return j, o[np.arange(n), j] == 0
+
+    def first_batch(self, X):
+        """Positions (-1 outside) and u0 values (NaN outside) for X of shape (n, ntheta).
+
+        The rows are first evaluated in float32 (about 10x faster than float64 here, and the
+        row products dominate the cost) against thresholds moved by a margin ``eps`` that
+        bounds float32's rounding error: a row is *surely violated* when ``A x > bt + eps`` and
+        *possibly violated* when ``A x > bt - eps``. The first region with no possible
+        violation is the exact answer when it is also the first region with no sure violation
+        (every region before it is surely out); states where that fails (within ~eps of a
+        facet) and states with non-finite entries are redone in float64.
+        """
+        n = X.shape[0]
+        with np.errstate(all="ignore"):
+            scale = float(np.abs(X).max(initial=0.0))
+        j = np.full(n, -1, dtype=np.int64)
+        if scale < 1e18:  # finite, and far from float32's range
+            # |error| <= ~ntheta * 2^-24 * sum_j |a_j x_j| (+ the thresholds' own rounding);
+            # eps is about 30 times that bound.
+            eps = 4e-6 * (self.row_l1 * scale + self.bt_max)
+            X32 = X.astype(np.float32)
+            S = X32 @ self.AT32  # (n, k*P)
+            j_lo, in_lo = self._first_words(S > (self.bt - eps).astype(np.float32), n)
+            j_hi, in_hi = self._first_words(S > (self.bt + eps).astype(np.float32), n)
+            sure = (j_lo == j_hi) & in_lo  # certainly inside region j_lo, the first one
+            sure_out = ~in_hi  # surely violated somewhere in every region
+            j[sure] = j_lo[sure]
+            redo = np.flatnonzero(~sure & ~sure_out)
+        else:
+            redo = np.arange(n)
+        if len(redo):
+            Xr = X[redo]
+            jr, inr = self._first_words(Xr @ self.AT > self.bt, len(redo))
+            inr &= np.isfinite(Xr).all(axis=1)  # NaN fails every row (as in locate_all)
+            j[redo] = np.where(inr, jr, -1)
+        inside = j >= 0
+        jj = np.maximum(j, 0)
+        # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
+        u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g_arr[jj]
         u[~inside] = np.nan
-        j[~inside] = -1
         return j, u
 
 
@@ -228,7 +270,7 @@ class FastLaw:
             blk = self._leaf_block(x)
         else:
             blk = self._blocks[0] if self._blocks else None
-        if blk is None:
+        if blk is None or not np.isfinite(x).all():
             return -1
         j = blk.first(x)
         return -1 if j < 0 else blk.id_list[j]

@@ -104,6 +104,12 @@ def test_empty_and_outside():
     far = np.full(p.ntheta, 10.0)
     assert np.isnan(law.u0(far)) and law.locate(far) == -1
     assert np.isnan(law.u0(np.full(p.ntheta, np.nan)))
+    assert law.locate(np.full(p.ntheta, np.nan)) == -1
+    bad = np.zeros((3, p.ntheta))
+    bad[0, 0], bad[1, 1], bad[2, 2] = np.nan, np.inf, 1e300
+    idx, u = law.locate_u0_batch(bad)
+    np.testing.assert_array_equal(idx, -1)
+    assert np.isnan(u).all()
     assert law.u0_batch(np.zeros((0, p.ntheta))).shape == (0,)
     with pytest.raises(ValueError):
         law.u0_batch(np.zeros((3, p.ntheta + 1)))
