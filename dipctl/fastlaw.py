@@ -157,13 +157,15 @@ class _Block:
             redo = np.arange(n)
         if len(redo):
             Xr = X[redo]
-            jr, inr = self._first_words(Xr @ self.AT > self.bt, len(redo))
+            with np.errstate(all="ignore"):  # inf * 0 in a non-finite state
+                jr, inr = self._first_words(Xr @ self.AT > self.bt, len(redo))
             inr &= np.isfinite(Xr).all(axis=1)  # NaN fails every row (as in locate_all)
             j[redo] = np.where(inr, jr, -1)
         inside = j >= 0
         jj = np.maximum(j, 0)
         # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
-        u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g_arr[jj]
+        with np.errstate(all="ignore"):
+            u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g_arr[jj]
         u[~inside] = np.nan
         return j, u
 
