@@ -117,6 +117,7 @@ class QPSolver:
         self.M = M / self.row_norm[:, None]
         self.m, self.nz = self.M.shape
         self._prox = None
+        self._ops: dict = {}  # active set -> (T, Lam), see _active_set_operators
 
     # -- the normalised problem -------------------------------------------------------------
     def _rhs(self, x):
@@ -195,20 +196,34 @@ class QPSolver:
         if idx.size == 0:
             z, lam = z_u, np.zeros(0)
         else:
-            GA = self.G[idx]
-            d_p = np.linalg.lstsq(GA, rhs[idx] - GA @ z_u, rcond=None)[0]
-            N = sla.null_space(GA)
-            if N.shape[1]:
-                d_p = d_p - N @ spd_solve(N.T @ self.H @ N, N.T @ (self.H @ d_p))
-            z = z_u + d_p
-            # Stationarity: H z + q + G_A' lam = H (z - z_u) + G_A' lam = 0.
-            lam = np.linalg.lstsq(GA.T, -(self.H @ d_p), rcond=None)[0]
+            T, Lam = self._active_set_operators(tuple(idx))
+            r = rhs[idx] - self.G[idx] @ z_u
+            z = z_u + T @ r
+            lam = Lam @ r
         scale = max(1.0, np.abs(rhs).max(), np.abs(self.G @ z).max())
         if lam.min(initial=0.0) < -1e-7 * max(1.0, np.abs(lam).max(initial=0.0)):
             return None
         if np.max(self.G[~self.pure] @ z - rhs[~self.pure], initial=0.0) > 1e-9 * scale:
             return None
         return z
+
+    def _active_set_operators(self, idx: tuple):
+        """Linear maps of an active set: ``delta = T r``, ``lam = Lam r``, ``r = b_A - G_A z_u``.
+
+        ``delta = (I - N (N'HN)^{-1} N'H) G_A^+ r`` meets the active rows exactly and is optimal
+        on their null space N; stationarity ``H delta + G_A' lam = 0`` gives lam. Computed once
+        per active set (with refined solves) and cached: closed loops revisit a few active sets.
+        """
+        ops = self._ops.get(idx)
+        if ops is None:
+            GA = self.G[list(idx)]
+            T = np.linalg.pinv(GA)
+            N = sla.null_space(GA)
+            if N.shape[1]:
+                T = T - N @ spd_solve(N.T @ self.H @ N, N.T @ (self.H @ T))
+            Lam = -np.linalg.pinv(GA.T) @ (self.H @ T)
+            ops = self._ops[idx] = (T, Lam)
+        return ops
 
     def _infeasibility(self, b, v):
         return float(np.max(self.M[~self.pure] @ v - b[~self.pure], initial=0.0))
