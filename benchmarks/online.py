@@ -1,0 +1,178 @@
+"""Online cost per call of the explicit law and of online QP solvers, same states, same run.
+
+Prints one table for the study's problem (``paper-case1``: N = 150, Nu = 3, hold, |u| <= 12,
+box |cart| <= 0.5, |theta| <= 0.5, |rates| <= 2, 5, 5): microseconds per state for
+
+- dipctl ``empc`` from Python, one state per call (``ExplicitMPC.evaluate``), and the raw
+  ``FastLaw.u0`` underneath it; the generic ``Partition.evaluate`` for reference;
+- dipctl batched (``FastLaw.u0_batch`` over all states, per state);
+- the exported C law (``dipctl.export_c``, compiled with ``cc -O2``; its own timing loop);
+- PPOPT's ``Solution.evaluate`` and its numba point location, if ppopt is installed
+  (``pip install -e '.[bench]'``);
+- daqp (raw ``daqp.solve`` on the condensed QP) and dipctl's online QP (proxsuite with polishing,
+  daqp as fallback: the ``mpc`` controller), on a subset of the states.
+
+Every state is drawn uniformly in the partition's box (seed 0). BLAS is limited to one thread.
+
+Usage::
+
+    python benchmarks/online.py [--states 10000] [--qp-states 2000] [--scenario paper-case1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+
+def per_call(fn, states, warm=50):
+    """Median and mean microseconds of fn(x) over the states (one timed call each)."""
+    for x in states[:warm]:
+        fn(x)
+    ts = np.empty(len(states))
+    clock = time.perf_counter
+    for i, x in enumerate(states):
+        t0 = clock()
+        fn(x)
+        ts[i] = clock() - t0
+    return float(np.median(ts) * 1e6), float(ts.mean() * 1e6)
+
+
+def batched(fn, X, repeats=7):
+    """Best-of-``repeats`` microseconds per state of fn(X)."""
+    fn(X)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(X)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(X) * 1e6
+
+
+def c_law(partition, X, key, name, precision="double"):
+    """ns per evaluation of the exported C law (None if no compiler), and max |u - python|."""
+    from dipctl.export_c import export_c
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None, None, "no C compiler"
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = export_c(partition, tmp, scenario_name=name, key=key, precision=precision)
+        exe = Path(tmp) / "law"
+        subprocess.run([cc, "-std=c99", "-O2", "-o", str(exe), str(paths[1]), str(paths[2])],
+                       check=True, capture_output=True)
+        text = "\n".join(" ".join(repr(float(v)) for v in x) for x in X) + "\n"
+        out = subprocess.run([str(exe)], input=text, check=True, capture_output=True,
+                             text=True).stdout.split()
+        u = np.array([float(v) for v in out[1::2]])
+        err = float(np.nanmax(np.abs(u - partition.evaluate(X)[:, 0])))
+        bench = subprocess.run([str(exe), "bench", "200"], input=text, check=True,
+                               capture_output=True, text=True).stdout
+        ns = float(bench.split()[0])
+    return ns / 1000.0, err, f"{Path(cc).name} -O2, {precision}"
+
+
+def ppopt_online(problem, X):
+    """PPOPT's evaluate and numba point location on its own partition (None if missing)."""
+    try:
+        from ppopt.mp_solvers.solve_mpqp import mpqp_algorithm, solve_mpqp
+        from ppopt.mpqp_program import MPQP_Program
+    except ImportError:
+        return None
+    from peers import ppopt_program  # same folder
+
+    prog = ppopt_program(problem)
+    sol = solve_mpqp(prog, mpqp_algorithm.combinatorial)
+    rows = {}
+    med, mean = per_call(lambda x: sol.evaluate(x.reshape(-1, 1)), X[:1000])
+    rows["PPOPT Solution.evaluate"] = (med, mean, f"{len(sol.critical_regions)} regions")
+    try:
+        from ppopt.point_location import PointLocation
+
+        pl = PointLocation(sol)
+        pl.is_inside(X[0].reshape(-1, 1))  # compile
+        med, mean = per_call(lambda x: pl.evaluate(x.reshape(-1, 1)), X[:5000])
+        rows["PPOPT numba PointLocation.evaluate"] = (med, mean, "")
+    except Exception as exc:  # noqa: BLE001 - report and go on
+        rows["PPOPT numba point location"] = (None, None, f"failed: {exc}")
+    del MPQP_Program
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenario", default="paper-case1")
+    ap.add_argument("--states", type=int, default=10000)
+    ap.add_argument("--qp-states", type=int, default=2000)
+    ap.add_argument("--cache-dir", default=None)
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    threadpool_limits(1)
+
+    import daqp
+
+    from dipctl.controllers import online_mpc
+    from dipctl.explicit import explicit_controller
+    from dipctl.fastlaw import FastLaw
+    from dipctl.scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    ctrl = explicit_controller(sc, args.cache_dir)
+    part, problem = ctrl.law.partition, ctrl.law.problem
+    fast = FastLaw.from_partition(part)
+    X = np.random.default_rng(0).uniform(part.lower, part.upper, (args.states, part.ntheta))
+    rows = {}
+    rows["dipctl empc (ExplicitMPC.evaluate)"] = (*per_call(ctrl.evaluate, X), "one state")
+    rows["dipctl FastLaw.u0"] = (*per_call(fast.u0, X), "one state")
+    rows["dipctl Partition.evaluate (generic)"] = (*per_call(part.evaluate, X[:2000]),
+                                                   "one state")
+    b = batched(fast.u0_batch, X)
+    rows["dipctl FastLaw.u0_batch"] = (b, b, f"{1 / b:.2f} M states/s")
+    c_us, c_err, c_note = c_law(part, X, ctrl.law.build.key if ctrl.law.build else "",
+                                sc.name)
+    rows["dipctl exported C"] = (c_us, c_us, f"{c_note}; max |du| {c_err:.1e}"
+                                 if c_err is not None else c_note)
+    c32, e32, n32 = c_law(part, X, "", sc.name, precision="float")
+    rows["dipctl exported C (float)"] = (c32, c32, f"{n32}; max |du| {e32:.1e}"
+                                         if e32 is not None else n32)
+    pp = ppopt_online(problem, X)
+    if pp is None:
+        print("PPOPT: not installed (pip install -e '.[bench]'); skipped", file=sys.stderr)
+    else:
+        rows.update(pp)
+    Xq = X[: args.qp_states]
+    H, F, G, W, S = problem.H, problem.F, problem.G, problem.W, problem.S
+    lo = np.full(len(W), -1e30)
+    sense = np.zeros(len(W), dtype=np.int32)
+
+    def daqp_raw(x):
+        return daqp.solve(H, F @ x, G, W + S @ x, lo, sense)
+
+    rows["daqp.solve (raw, condensed QP)"] = (*per_call(daqp_raw, Xq), "cold start")
+    mpc = online_mpc(sc)
+    rows["dipctl mpc (proxsuite + polish)"] = (*per_call(mpc.evaluate, Xq), "accurate solve")
+
+    print(f"# Online cost per state: {sc.name}, {part.n_regions} regions, "
+          f"{args.states} random states in the box")
+    print(f"# machine: {platform.node()} {platform.machine()} {platform.processor() or ''} "
+          f"python {platform.python_version()}, numpy {np.__version__}, BLAS threads 1")
+    print(f"| {'method':42s} | {'median µs':>10s} | {'mean µs':>9s} | note")
+    print(f"|{'-' * 44}|{'-' * 12}|{'-' * 11}|-----")
+    for name, (med, mean, note) in rows.items():
+        m1 = f"{med:10.3f}" if med is not None else f"{'n/a':>10s}"
+        m2 = f"{mean:9.3f}" if mean is not None else f"{'n/a':>9s}"
+        print(f"| {name:42s} | {m1} | {m2} | {note}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
