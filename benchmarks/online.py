@@ -96,12 +96,14 @@ def ppopt_online(problem, X):
     med, mean = per_call(lambda x: sol.evaluate(x.reshape(-1, 1)), X[:1000])
     rows["PPOPT Solution.evaluate"] = (med, mean, f"{len(sol.critical_regions)} regions")
     try:
-        from ppopt.point_location import PointLocation
+        from ppopt.upop.point_location import PointLocation
 
         pl = PointLocation(sol)
         pl.is_inside(X[0].reshape(-1, 1))  # compile
+        med, mean = per_call(lambda x: pl.locate(x.reshape(-1, 1)), X)
+        rows["PPOPT numba PointLocation.locate"] = (med, mean, "region index only")
         med, mean = per_call(lambda x: pl.evaluate(x.reshape(-1, 1)), X[:5000])
-        rows["PPOPT numba PointLocation.evaluate"] = (med, mean, "")
+        rows["PPOPT numba PointLocation.evaluate"] = (med, mean, "index + law (Python)")
     except Exception as exc:  # noqa: BLE001 - report and go on
         rows["PPOPT numba point location"] = (None, None, f"failed: {exc}")
     del MPQP_Program

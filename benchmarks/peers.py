@@ -176,6 +176,7 @@ def main(argv=None):
               file=sys.stderr)
     print(f"# machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
           f"python {platform.python_version()}, numpy {np.__version__}, BLAS threads 1")
+    print("# PPOPT sub-solvers: glpk (cvxopt) for LPs, daqp for QPs, given explicitly")
     print("# pdaqp: not measured (downloads a Julia runtime on import: cannot run offline); "
           "MPT3: not measured (needs MATLAB)")
     results = {}
@@ -185,7 +186,7 @@ def main(argv=None):
         rows = [("dipctl", ours)]
         if have_ppopt:
             for alg in args.algorithms.split(","):
-                rows.append((f"PPOPT {alg} (daqp)", run_ppopt(key, alg, args.repeats,
+                rows.append((f"PPOPT {alg}", run_ppopt(key, alg, args.repeats,
                                                                args.timeout)))
         print(f"\n## {PROBLEMS[key][0]} (box |cart|<=0.5, |theta|<=0.5, |rates|<=2,5,5; "
               f"dipctl tol 1e-6)")
