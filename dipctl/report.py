@@ -447,8 +447,8 @@ def study_rows(cases: dict, cache_dir) -> list:
                      f"{us.mean() / 1000:.3f} ms", "different machine and implementation "
                      "(point location over the regions, numpy)"])
         rows.append(["eMPC time per step, max", "1.05 ms (MATLAB, Core i5)",
-                     f"{us.max() / 1000:.3f} ms", "the max is dominated by interpreter and OS "
-                     "jitter; both are far below Ts = 5 ms"])
+                     f"{us.max() / 1000:.3f} ms", "single outliers from interpreter, garbage "
+                     "collection and OS pauses (and the first call's set-up); compare the mean"])
     return rows
 
 
@@ -493,7 +493,12 @@ def _case_rows(cases: dict) -> list:
                          else f"not settled in {_duration_note(cases, 'paper-case1')}", slow])
             lr, er = _run(cases, "paper-case1", "lqr"), _run(cases, "paper-case1", "empc")
             a, b = angle_overshoot_deg(lr.x[:, 2]), angle_overshoot_deg(er.x[:, 2])
-            more = f"LQR's is {fmt_pct(-reduction(b, a))} more" if b else "eMPC's is 0"
+            if not b:
+                more = "eMPC's is 0"
+            elif a >= b:
+                more = f"LQR's is {fmt_pct(-reduction(b, a))} more"
+            else:
+                more = f"LQR's is {fmt_pct(reduction(b, a))} less"
             rows.append(["case 1: θ2 undershoot (past zero), LQR vs eMPC",
                          "LQR over 50 % more than eMPC", f"LQR {a:.2f}°, eMPC {b:.2f}° ({more})",
                          "agrees" if b and a > 1.5 * b else slow])
@@ -534,7 +539,8 @@ def _case_rows(cases: dict) -> list:
                           for c, r in cases[name].runs.items())
         rows.append([f"{name.replace('paper-', '')}: input within ±12", "yes, both",
                      f"max |u|: {peaks}",
-                     "agrees: the actuator saturates every controller at ±12 N"])
+                     "agrees: the actuator clips every controller to ±12 N (12.00 N: the "
+                     "controller asked for more)"])
     return rows
 
 
