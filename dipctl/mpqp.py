@@ -612,7 +612,7 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
     status = "ok"
     if const.any():
         if np.any(r[const] < -_ZERO_CONST):
-            return None, None, "empty"
+            return (None, None, "empty", None) if with_ids else (None, None, "empty")
         for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
             if pos >= m:
                 continue  # parameter-only rows never vanish (zero ones were removed)
@@ -840,7 +840,7 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                 visited[mask] = _LICQ
                 explore_up = True
             else:
-                R, r, status = _region_rows(nrm, act, Lk)
+                R, r, status, ids = _region_rows(nrm, act, Lk, with_ids=True)
                 if status == "lex":
                     state["lex"] += 1
                     explore_up = explore_down = True
@@ -861,6 +861,12 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                             explore_up = explore_down = True
         if explore_down:
             visited[mask] = _NONEMPTY
+            # A constraint whose slack is positive on the whole box is never tight in this
+            # region, so no neighbour through one of its faces contains it: do not add it.
+            never = (r - np.abs(R).sum(axis=1) >= 0) & (ids >= m)
+            reach = -1  # all bits
+            for j in (ids[never] - m).tolist():
+                reach &= ~(1 << j)
         if explore_up:
             for i in act:
                 sub = mask & ~(1 << i)
@@ -868,7 +874,7 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                     visited[sub] = _QUEUED
                     queue.append(sub)
         if explore_down and len(act) <= nz:
-            allowed = possible & ~mask
+            allowed = possible & ~mask & reach
             for i in act:
                 allowed &= compat[i]
             for j in _bits(allowed):

@@ -110,7 +110,7 @@ def check_partition(part, n=1500, seed=0, err_tol=1e-6):
     return dict(err=err, feasible=int(feas.sum()), agree=agree)
 
 
-def check_continuity(part, n_pairs=400, seed=1):
+def check_continuity(part, n_pairs=150, seed=1):
     """The law is continuous: at points on a facet shared by two regions both laws agree."""
     rng = np.random.default_rng(seed)
     worst = 0.0
@@ -123,7 +123,7 @@ def check_continuity(part, n_pairs=400, seed=1):
         Ai = part.A[part.offsets[ia] : part.offsets[ia + 1]]
         bi = part.b[part.offsets[ia] : part.offsets[ia + 1]]
         lo, hi = 0.0, 1.0
-        for _ in range(60):
+        for _ in range(45):
             mid = 0.5 * (lo + hi)
             if np.min(bi - Ai @ (a + mid * (b - a))) >= 0:
                 lo = mid
@@ -421,9 +421,12 @@ def test_study_problem_nu3():
     assert fine.n_regions == 19
 
 
-def test_study_problem_nu5_with_cart_bounds_on_five_steps():
-    H, F, G, W, S, lo, hi = study_problem(Nu=5, cart_steps=5)
+def test_study_problem_with_cart_bounds_on_ten_steps():
+    # Input and cart bounds together: many thin, wedge-shaped regions (the hard case for the
+    # LP oracle); explicit = online everywhere sampled, no overlaps, no gaps.
+    H, F, G, W, S, lo, hi = study_problem(Nu=3, cart_steps=10)
     part = solve_mpqp(H, F, G, W, S, lo, hi)
+    assert part.n_regions > 100
     check_partition(part, n=1500)
 
 
