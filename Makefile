@@ -18,6 +18,9 @@ demo: $(STAMP)  ## LQR vs MPC (vs eMPC) on the default scenario, the study's cas
 test: $(STAMP)  ## the whole test suite
 	$(BIN)/python -m pytest
 
+paper: $(STAMP)  ## the study reproduced: report/report.html with figures
+	$(BIN)/dipctl report --format html
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 

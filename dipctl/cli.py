@@ -429,6 +429,46 @@ def verify(
         raise typer.Exit(EXIT_CHECK)
 
 
+@app.command()
+def report(
+    scenarios: Annotated[list[str] | None, typer.Argument(
+        help="Scenario files or packaged names (default: every packaged paper-*.yaml).")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("report"),
+    fmt: Annotated[str, typer.Option("--format", help="md, or html (report.md as well).")]
+    = "md",
+    cache_dir: CacheDirOpt = None,
+):
+    """Reproduce the study side by side: report.md (or .html) with figures and tables."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from dipctl.report import write_report
+    from dipctl.scenario import load_scenario
+
+    def run():
+        if fmt not in ("md", "html"):
+            raise InputError([f"--format: must be md or html, got {fmt!r}"])
+        scs = [load_scenario(s) for s in scenarios or []]  # bad names fail before any work
+        if not _err().is_terminal:
+            return write_report(scs, out, fmt=fmt, cache_dir=cache_dir)
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=_err(), transient=True) as bar:
+            task = bar.add_task("report", total=None)
+
+            def progress(description, done, total):
+                bar.update(task, description=description, completed=done, total=total)
+
+            return write_report(scs, out, fmt=fmt, cache_dir=cache_dir, progress=progress)
+
+    path = _run(False, run)
+    _out().print(f"wrote {path}", markup=False, highlight=False)
+
+
 cache_app = typer.Typer(help="Show and manage the region cache.", no_args_is_help=True,
                         context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(cache_app, name="cache")
