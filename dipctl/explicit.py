@@ -131,15 +131,16 @@ class ExplicitMPC:
 
     Outside the partition the controller uses ``fallback``: ``lqr`` (u = -Kx; the actuator
     saturates it), ``mpc`` (the online QP), ``nearest`` (the law of the region whose Chebyshev
-    centre is nearest in the scaled box) or ``soft`` (reserved for the soft-constrained law; falls
-    back to ``lqr`` until one is configured). Each such step is counted in
-    ``outside_partition_steps``.
+    centre is nearest in the scaled box) or ``soft`` (the explicit law of the same problem with
+    the cart bound softened, ``soft_law``; where that is undefined too, LQR). Each such step is
+    counted in ``outside_partition_steps``.
     """
 
     law: ExplicitLaw
     fallback: str = "lqr"
     name: str = "empc"
     outside_partition_steps: int = 0
+    soft_law: ExplicitLaw | None = None
     _online: object = field(default=None, repr=False)
 
     def reset(self) -> None:
@@ -154,6 +155,10 @@ class ExplicitMPC:
             sol = self._online.solve(x)
             if sol.status == "solved":
                 return sol.z[:1]
+        if self.fallback == "soft" and self.soft_law is not None:
+            u = self.soft_law.evaluate(x)
+            if not np.isnan(u[0]):
+                return u
         if self.fallback == "nearest":
             p = self.law.partition
             hw = 0.5 * (p.upper - p.lower)
@@ -182,4 +187,13 @@ class ExplicitMPC:
 def explicit_controller(scenario, cache_dir=None, **kwargs) -> ExplicitMPC:
     """The ``empc`` controller of a scenario."""
     law = explicit_law(scenario, cache_dir, **kwargs)
-    return ExplicitMPC(law=law, fallback=scenario.regions.outside)
+    soft_law = None
+    mpc = scenario.mpc
+    if scenario.regions.outside == "soft" and mpc.cart_bounds is not None:
+        if mpc.cart_constraint == "soft":
+            soft_law = law  # the law itself is already the soft one
+        else:
+            soft = scenario.model_copy(update={"mpc": mpc.model_copy(
+                update={"cart_constraint": "soft"})})
+            soft_law = explicit_law(soft, cache_dir, **kwargs)
+    return ExplicitMPC(law=law, fallback=scenario.regions.outside, soft_law=soft_law)
