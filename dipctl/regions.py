@@ -7,7 +7,8 @@ scaled to [-1, 1]* (see :mod:`dipctl.mpqp`), so one tolerance means the same thi
 direction and in every region: θ is inside region ``i`` when ``min(b - A θ) ≥ -tol`` over the
 region's rows.
 
-Two locators, with the same answer (the lowest region index that contains θ, -1 if none):
+Two locators, with the same answer (see :func:`choose_region`: the lowest region index that
+contains θ; in the band of width tol around the partition, the nearest region; -1 if none):
 
 - :func:`locate_all` evaluates every row for a block of points at once (numpy, no Python loop over
   points). Its cost grows with the total number of rows.
@@ -55,11 +56,39 @@ def locate_all(A, b, offsets, theta, tol):
         th = theta[s : s + block]
         slack = b[:, None] - A @ th.T  # (total_rows, block)
         worst = np.minimum.reduceat(slack, starts, axis=0)  # (n_regions, block)
-        inside = worst >= -tol
-        found = inside.any(axis=0)
-        first = np.argmax(inside, axis=0)
-        out[s : s + block] = np.where(found, first, -1)
+        out[s : s + block] = choose_region(worst, tol)
     return out
+
+
+#: Slacks above -_TIE count as "inside" exactly (rounding of b - Aθ on a facet is ~1e-16).
+_TIE = 1e-12
+
+
+def choose_region(worst, tol):
+    """Pick a region for each point from the smallest slack of each candidate region.
+
+    Parameters
+    ----------
+    worst : ndarray, shape (n_candidates, n)
+        ``min(b_i - A_i θ)`` of candidate region i (in ascending index order) at each point.
+    tol : float
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+        Position in the candidate list: the lowest candidate that contains the point (slack
+        >= -1e-12, so on a shared facet the lowest index); if none does, the candidate that is
+        nearest (largest smallest slack) provided it is within ``tol``; else -1. Preferring a
+        region the point is really in matters: the band of width tol beyond a facet belongs to
+        the neighbour, whose law is exact there, while extrapolating the lower-index region's
+        law into it is off by tol times the jump in the laws' gradients (4e-4 on the study's
+        problem).
+    """
+    inside = worst >= -_TIE
+    first = np.argmax(inside, axis=0)
+    nearest = np.argmax(worst, axis=0)
+    near_ok = worst[nearest, np.arange(worst.shape[1])] >= -tol
+    return np.where(inside.any(axis=0), first, np.where(near_ok, nearest, -1))
 
 
 @dataclass(frozen=True)
@@ -196,8 +225,6 @@ class SearchTree:
             th = theta[group]
             slack = b[rows, None] - A[rows] @ th.T
             worst = np.minimum.reduceat(slack, starts, axis=0)
-            inside = worst >= -tol
-            found = inside.any(axis=0)
-            first = np.argmax(inside, axis=0)
-            out[group] = np.where(found, cand[first], -1)
+            pick = choose_region(worst, tol)
+            out[group] = np.where(pick >= 0, cand[pick], -1)
         return out

@@ -165,10 +165,6 @@ def test_laws_continuous_across_facets(case1):
             assert du <= lipschitz * 2 * h + 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: Partition.locate returns the lowest-index region "
-                   "whose slacks are >= -tol, even when the state lies strictly inside another "
-                   "region; in a band of width tol (scaled) beyond a facet the neighbour's law is "
-                   "extrapolated: evaluate() differs from the QP by ~4e-4 and jumps there")
 def test_evaluate_continuous_across_region_boundaries(case1):
     """Through locate/evaluate (what the empc controller uses)."""
     _, law, solver = case1
