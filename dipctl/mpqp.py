@@ -80,14 +80,14 @@ _ZERO_ROW = 1e-11
 #: Constant rows of a region description within this of zero vanish identically (degenerate).
 _ZERO_CONST = 1e-10
 #: Relaxation (scaled box units) used when asking "non-empty at all?": lower-dimensional faces
-#: count as non-empty. It is generous on purpose: daqp (like HiGHS at 1e-7) can be wrong by a
-#: few 1e-7 on the thin wedge-shaped regions of the study's problem, and an "empty" verdict is
-#: relied upon (no exploration past it; redundancy certificates), so it must be certain.
-_TOUCH = 1e-6
+#: count as non-empty. It is generous on purpose: on the thin slabs of the study's problem
+#: (many nearly parallel rows) daqp can call a set empty that holds a ball of radius ~2e-6,
+#: and an "empty" verdict stops the exploration there, so it must be certain.
+_TOUCH = 1e-5
 #: Relaxation of the other rows in the per-row redundancy test (same reason: a row is dropped
 #: only when it is certainly redundant; a facet smaller than this may be lost, growing the
 #: region by at most about this much, within the location tolerance).
-_REDUNDANCY_RELAX = 1e-6
+_REDUNDANCY_RELAX = 1e-5
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
@@ -846,6 +846,21 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                     explore_up = explore_down = True
                 elif status == "ok":
                     thick, x = _ldp_feasible(R, r, tol, n, counter)
+                    touch = thick
+                    if not thick:
+                        touch, _ = _ldp_feasible(R, r, -_TOUCH, n, counter)
+                        if touch:
+                            # Second opinion on thickness: the least-distance test can miss a
+                            # thin slab a little thicker than tol; the Chebyshev LP decides.
+                            need = r - np.abs(R).sum(axis=1) < 0
+                            eye = np.eye(n)
+                            x, rad = _chebyshev(
+                                np.vstack([R[need], eye, -eye]),
+                                np.concatenate([r[need], np.ones(2 * n)]),
+                                n,
+                                counter,
+                            )
+                            thick = rad >= tol
                     if thick:
                         kept.append((mask, act, x))
                         if max_regions is not None and len(kept) > max_regions:
@@ -854,11 +869,9 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                                 f"regions ({len(kept)} found, {len(queue)} candidates queued)"
                             )
                         explore_up = explore_down = True
-                    else:
-                        touch, _ = _ldp_feasible(R, r, -_TOUCH, n, counter)
-                        if touch:
-                            state["thin"] += 1
-                            explore_up = explore_down = True
+                    elif touch:
+                        state["thin"] += 1
+                        explore_up = explore_down = True
         if explore_down:
             visited[mask] = _NONEMPTY
             # A constraint whose slack is positive on the whole box is never tight in this
@@ -1180,6 +1193,13 @@ def _minimal_rows(R, r, n, counter, rng):
         else:
             alive[i] = False  # redundant: stays switched off
     Rm, rm = Rn[alive], rn[alive]
+    if rad < 1e-5:
+        # daqp's LP can be off by a few 1e-7 on thin slabs: ask HiGHS as well, keep the larger
+        # (both are lower bounds up to their feasibility tolerances).
+        counter.lps += 1
+        cc2, rad2 = _chebyshev_highs(Rm, rm, n, box=False)
+        if cc2 is not None and rad2 > rad:
+            cc, rad = cc2, rad2
     return Rm, rm, cc, rad, _bbox(Rm, rm, n, counter)
 
 
