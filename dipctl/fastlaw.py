@@ -8,18 +8,20 @@ everything so that one state costs a handful of numpy calls and no allocation:
    multiple of 8; padding rows are ``0 · θ ≤ +inf``), and the u0 rows of the regions' laws are
    appended: one matrix ``M`` of shape ``(k·P + k, ntheta)``. One ``M @ x`` gives every row's
    ``A θ`` *and* every region's ``F_0 θ``.
-2. **Violations as machine words.** ``A θ > b + tol`` (the same test as ``b - A θ < -tol`` in
-   :func:`dipctl.regions.locate_all`) is written into a bool buffer; viewed as ``uint64``, each
-   region is ``P / 8`` words, all zero exactly when the region contains θ. OR-ing a region's
-   words and taking ``argmin`` gives the *lowest* index of a region containing θ (``argmin``
-   returns the first minimum) -- the tie rule of :meth:`Partition.locate`.
-3. **Large partitions.** A k-d tree over the regions' bounding boxes (the same padded boxes as
-   :meth:`Partition.search_tree`) is walked in plain Python (a few list look-ups per level) to
-   one leaf, which holds its own packed block of candidate regions (ascending, so the lowest
-   index still wins).
+2. **Violations as machine words.** ``A θ > b + 1e-12`` (a state is *really* inside a region
+   when every slack ``b - A θ >= -1e-12``, as in :func:`dipctl.regions.choose_region`) is
+   written into a bool buffer; viewed as ``uint64``, each region is ``P / 8`` words, all zero
+   exactly when the region contains θ. OR-ing a region's words and taking ``argmin`` gives the
+   *lowest* index of a region containing θ (``argmin`` returns the first minimum) -- the tie
+   rule of :meth:`Partition.locate`. When no region really contains θ, the rare second rule of
+   ``choose_region`` applies (the region with the largest smallest slack, if that is at least
+   ``-tol``), computed exactly.
+3. **Large partitions.** The partition's own k-d tree (:meth:`Partition.search_tree`) is walked
+   in plain Python (a few list look-ups per level) to one leaf, which holds its own packed
+   block of candidate regions (ascending, so the lowest index still wins).
 
-The answer equals ``Partition.evaluate(θ)[0]`` (same rows, same tolerance, same tie rule; NaN
-outside every region) up to floating-point rounding of the dot products.
+The answer equals ``Partition.locate`` / ``Partition.evaluate(θ)[0]`` (same rows, same rules;
+NaN outside every region) up to floating-point rounding of the dot products.
 
 The single-state method :meth:`FastLaw.u0` writes into buffers owned by the object, so one
 ``FastLaw`` must not be used from several threads at once (make one per thread with
@@ -32,15 +34,15 @@ import math
 
 import numpy as np
 
-from dipctl.regions import SearchTree
+from dipctl import regions as _regions
 
 __all__ = ["FastLaw"]
 
 #: Partitions with at most this many padded rows are checked in one block (no tree): one
 #: matvec over every region is then cheaper than walking a tree.
 _SINGLE_BLOCK_ROWS = 1024
-#: Leaf size of the k-d tree for large partitions (regions per leaf before splitting stops).
-_LEAF_SIZE = 24
+#: Slack above -_TIE counts as really inside (the rule of dipctl.regions.choose_region).
+_TIE = getattr(_regions, "_TIE", 1e-12)
 #: States per chunk in the batched evaluation (bounds the temporaries to a few MB).
 _BATCH_ROWS = 2048
 
@@ -59,7 +61,7 @@ class _Block:
     AT : ndarray, shape (ntheta, k*P)
         The inequality rows transposed, contiguous (for the batched product ``X @ AT``).
     bt : ndarray, shape (k*P,)
-        ``b + tol`` (``+inf`` on padding rows).
+        ``b + 1e-12`` (``+inf`` on padding rows).
     g : list of float, length k
         u0 law offsets (``law_g[:, 0]``).
     """
@@ -76,7 +78,7 @@ class _Block:
         for j, r in enumerate(ids):
             a, e = int(p.offsets[r]), int(p.offsets[r + 1])
             M[j * P : j * P + (e - a)] = p.A[a:e]
-            bt[j * P : j * P + (e - a)] = p.b[a:e] + p.tol
+            bt[j * P : j * P + (e - a)] = p.b[a:e] + _TIE
         M[k * P :] = law_F0[ids]
         self.ids = ids
         self.id_list = ids.tolist()
@@ -91,6 +93,12 @@ class _Block:
         self.bt = bt
         self.g = law_g0[ids].tolist()
         self.g_arr = law_g0[ids].copy()
+        self._init_reduced(p, ids)
+        # The block's own rows, unpadded, for the exact rule (dipctl.regions.locate_all).
+        rows = np.concatenate([np.arange(p.offsets[r], p.offsets[r + 1]) for r in ids])
+        self.A_loc, self.b_loc = p.A[rows], p.b[rows]
+        self.off_loc = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.tol = float(p.tol)
         # Single-state buffers and views into them (allocated once).
         self.buf = np.empty(k * P + k)
         self.rows = self.buf[: k * P]
@@ -113,15 +121,59 @@ class _Block:
             for c in cols[2:]:
                 np.bitwise_or(o, c, out=o)
         j = int(o.argmin())
-        return -1 if o[j] else j
+        if o[j]:
+            return self._nearest(x)
+        return j
 
-    def _first_words(self, viol, n):
+    def _nearest(self, x):
+        """No region really contains x: the nearest one within tol (choose_region's rule)."""
+        with np.errstate(all="ignore"):
+            slack = self.b_loc - self.A_loc @ x
+        worst = np.minimum.reduceat(slack, self.off_loc[:-1])
+        return int(_regions.choose_region(worst[:, None], self.tol)[0])
+
+    def _init_reduced(self, p, ids):
+        """Rows for the batched float32 pass over states inside the parameter box.
+
+        A row with a single nonzero entry ``a_j`` whose threshold lies beyond the box face
+        (``a_j > 0`` and ``bt >= a_j * upper_j``, or ``a_j < 0`` and ``bt >= a_j * lower_j``)
+        holds at every state inside the box, exactly (``a_j * x_j <= a_j * upper_j`` in IEEE
+        arithmetic). Such rows (the box faces, about half of the study's rows) are left out of
+        the float32 pass, which is only used for states inside the box.
+        """
+        k, nth = len(ids), p.ntheta
+        keep_rows = []
+        for r in ids:
+            a, e = int(p.offsets[r]), int(p.offsets[r + 1])
+            A, bt = p.A[a:e], p.b[a:e] + _TIE
+            nnz = (A != 0).sum(axis=1)
+            j = np.argmax(A != 0, axis=1)
+            aj = A[np.arange(e - a), j]
+            face = (nnz == 1) & (((aj > 0) & (bt >= aj * p.upper[j]))
+                                 | ((aj < 0) & (bt >= aj * p.lower[j])))
+            keep_rows.append(np.arange(a, e)[~face])
+        P2 = 8 * max(1, math.ceil(max((len(x) for x in keep_rows), default=1) / 8))
+        A2 = np.zeros((k * P2, nth))
+        bt2 = np.full(k * P2, np.inf)
+        for i, rows in enumerate(keep_rows):
+            A2[i * P2 : i * P2 + len(rows)] = p.A[rows]
+            bt2[i * P2 : i * P2 + len(rows)] = p.b[rows] + _TIE
+        self.P2, self.W2 = P2, P2 // 8
+        self.AT2_32 = np.ascontiguousarray(A2.T).astype(np.float32)
+        self.bt2 = bt2
+        self.row_l1_2 = float(np.abs(A2).sum(axis=1).max(initial=0.0))
+        self.bt_max_2 = float(np.abs(bt2[np.isfinite(bt2)]).max(initial=0.0))
+        self.lower = np.asarray(p.lower, float)
+        self.upper = np.asarray(p.upper, float)
+
+    def _first_words(self, viol, n, W=None):
         """First region with no flagged row, per state, and whether it has none (n,), (n,)."""
-        words = viol.view(np.uint64).reshape(n, self.k, self.W)
+        W = self.W if W is None else W
+        words = viol.view(np.uint64).reshape(n, self.k, W)
         o = words[:, :, 0]
-        if self.W > 1:
+        if W > 1:
             o = o | words[:, :, 1]  # plain ORs: much cheaper than np.bitwise_or.reduce
-            for w in range(2, self.W):
+            for w in range(2, W):
                 o |= words[:, :, w]
         j = np.argmin(o, axis=1)
         return j, o[np.arange(n), j] == 0
@@ -129,38 +181,44 @@ class _Block:
     def first_batch(self, X):
         """Positions (-1 outside) and u0 values (NaN outside) for X of shape (n, ntheta).
 
-        The rows are first evaluated in float32 (about 10x faster than float64 here, and the
-        row products dominate the cost) against thresholds moved by a margin ``eps`` that
-        bounds float32's rounding error: a row is *surely violated* when ``A x > bt + eps`` and
+        States inside the parameter box go through a float32 pass over the rows that are not
+        box faces (see :meth:`_init_reduced`; about 10x faster than float64 here, and the row
+        products dominate the cost), against thresholds moved by a margin ``eps`` that bounds
+        float32's rounding error: a row is *surely violated* when ``A x > bt + eps`` and
         *possibly violated* when ``A x > bt - eps``. The first region with no possible
         violation is the exact answer when it is also the first region with no sure violation
-        (every region before it is surely out); states where that fails (within ~eps of a
-        facet) and states with non-finite entries are redone in float64.
+        (every region before it is surely out). States where that fails (within ~eps of a
+        facet), states in no region (the nearest region within tol may then be chosen), states
+        outside the box and non-finite states go through :func:`dipctl.regions.locate_all`.
         """
         n = X.shape[0]
-        with np.errstate(all="ignore"):
-            scale = float(np.abs(X).max(initial=0.0))
         j = np.full(n, -1, dtype=np.int64)
-        if scale < 1e18:  # finite, and far from float32's range
+        with np.errstate(invalid="ignore"):
+            inbox = (X >= self.lower).all(axis=1) & (X <= self.upper).all(axis=1)
+        fast = np.flatnonzero(inbox)
+        redo = np.flatnonzero(~inbox)
+        if len(fast):
+            Xf = X if len(fast) == n else X[fast]
+            scale = float(np.abs(Xf).max(initial=0.0))
             # |error| <= ~ntheta * 2^-24 * sum_j |a_j x_j| (+ the thresholds' own rounding);
             # eps is about 30 times that bound.
-            eps = 4e-6 * (self.row_l1 * scale + self.bt_max)
-            X32 = X.astype(np.float32)
-            S = X32 @ self.AT32  # (n, k*P)
-            j_lo, in_lo = self._first_words(S > (self.bt - eps).astype(np.float32), n)
-            j_hi, in_hi = self._first_words(S > (self.bt + eps).astype(np.float32), n)
+            eps = 4e-6 * (self.row_l1_2 * scale + self.bt_max_2)
+            S = Xf.astype(np.float32) @ self.AT2_32  # (m, k*P2)
+            m = len(fast)
+            j_lo, in_lo = self._first_words(S > (self.bt2 - eps).astype(np.float32), m, self.W2)
+            j_hi, in_hi = self._first_words(S > (self.bt2 + eps).astype(np.float32), m, self.W2)
             sure = (j_lo == j_hi) & in_lo  # certainly inside region j_lo, the first one
-            sure_out = ~in_hi  # surely violated somewhere in every region
-            j[sure] = j_lo[sure]
-            redo = np.flatnonzero(~sure & ~sure_out)
-        else:
-            redo = np.arange(n)
+            del in_hi
+            j[fast[sure]] = j_lo[sure]
+            unsure = fast[~sure]
+            if len(unsure):
+                redo = np.concatenate([redo, unsure])
         if len(redo):
-            Xr = X[redo]
+            # Exactly as Partition.locate: the lowest region really containing the state, else
+            # the nearest within tol, else none.
             with np.errstate(all="ignore"):  # inf * 0 in a non-finite state
-                jr, inr = self._first_words(Xr @ self.AT > self.bt, len(redo))
-            inr &= np.isfinite(Xr).all(axis=1)  # NaN fails every row (as in locate_all)
-            j[redo] = np.where(inr, jr, -1)
+                j[redo] = _regions.locate_all(self.A_loc, self.b_loc, self.off_loc, X[redo],
+                                              self.tol)
         inside = j >= 0
         jj = np.maximum(j, 0)
         # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
@@ -184,7 +242,7 @@ class FastLaw:
         True when the partition is large enough for the k-d tree.
     """
 
-    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS, leaf_size=_LEAF_SIZE):
+    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS):
         p = partition
         self.n_regions = int(p.n_regions)
         self.ntheta = int(p.ntheta)
@@ -202,13 +260,10 @@ class FastLaw:
         if padded <= single_block_rows:
             self._blocks = [_Block(p, np.arange(self.n_regions), law_F0, law_g0)]
             return
-        # Large partition: k-d tree over the bounding boxes, padded exactly like
-        # Partition.search_tree (location tolerance in original units, with margin).
+        # Large partition: the partition's own k-d tree over the bounding boxes, so that every
+        # state is checked against the same candidate regions as in Partition.locate.
         self.uses_tree = True
-        hw = 0.5 * (p.upper - p.lower)
-        pad = 2.0 * p.tol * hw
-        tree = SearchTree.build(p.bbox[:, 0] - pad, p.bbox[:, 1] + pad, p.lower, p.upper,
-                                leaf_size=leaf_size)
+        tree = p.search_tree()
         self._tree = tree
         # Plain lists: a Python walk indexes lists much faster than numpy arrays.
         self._dim = tree.split_dim.tolist()

@@ -62,7 +62,7 @@ def test_study_partition_matches(study_partition):
 def test_study_partition_tree_path_matches(study_partition):
     # Force the k-d tree path on the small partition: same answers.
     p = study_partition
-    law = FastLaw.from_partition(p, single_block_rows=0, leaf_size=4)
+    law = FastLaw.from_partition(p, single_block_rows=0)
     assert law.uses_tree
     check_same(p, law, states(p, 3000))
 
@@ -72,13 +72,14 @@ def test_random_partitions_match(seed):
     p = random_partition(seed)
     assert p.n_regions > 5
     for law in (FastLaw.from_partition(p),
-                FastLaw.from_partition(p, single_block_rows=0, leaf_size=8)):
+                FastLaw.from_partition(p, single_block_rows=0)):
         check_same(p, law, states(p, 3000, seed=seed))
 
 
 def test_points_on_facets(study_partition):
     # Points projected from each region's Chebyshev centre onto each of its facets: most lie on
-    # a facet shared with a neighbour (both contain them within tol; the lowest index wins).
+    # a facet shared with a neighbour (both contain them; the lowest index wins), some in the
+    # tolerance band of a neighbour only (the region really containing them wins).
     p = study_partition
     law = FastLaw.from_partition(p)
     pts = []
