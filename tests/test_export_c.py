@@ -38,6 +38,18 @@ def states(p, n, seed=1, widen=1.1):
     return np.vstack([X, p.chebyshev_centre])
 
 
+def facet_points(p):
+    """Each region's Chebyshev centre projected onto each of its facets: on shared facets, or
+    in the tolerance band of a neighbour (both rules of the location are exercised)."""
+    pts = []
+    for i in range(p.n_regions):
+        c = p.chebyshev_centre[i]
+        for r in range(p.offsets[i], p.offsets[i + 1]):
+            a = p.A[r]
+            pts.append(c + (p.b[r] - a @ c) / (a @ a) * a)
+    return np.array(pts)
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     sc = load_scenario("paper-case1")
@@ -72,7 +84,7 @@ def test_provenance_in_header(study, tmp_path):
 @needs_cc
 def test_double_matches_python(study, tmp_path):
     p = study.partition
-    X = states(p, 4000)
+    X = np.vstack([states(p, 4000), facet_points(p)])
     paths = export_c(p, tmp_path, scenario_name="paper-case1", key=study.key)
     idx, u = compile_and_run(paths, X, tmp_path)
     np.testing.assert_array_equal(idx, p.locate(X))
@@ -99,7 +111,7 @@ def test_float_close_to_python(study, tmp_path):
 def test_tree_export_matches_python(seed, tmp_path):
     # Random mpQPs with 100-200 regions: the k-d tree path (forced on from 1 region).
     p = random_partition(seed)
-    X = states(p, 3000, seed=seed)
+    X = np.vstack([states(p, 3000, seed=seed), facet_points(p)])
     paths = export_c(p, tmp_path, scenario_name=f"random{seed}", tree_min_regions=1)
     assert "k-d tree" in paths[0].read_text()
     idx, u = compile_and_run(paths, X, tmp_path)
