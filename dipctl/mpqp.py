@@ -84,10 +84,14 @@ _ZERO_CONST = 1e-10
 #: (many nearly parallel rows) daqp can call a set empty that holds a ball of radius ~2e-6,
 #: and an "empty" verdict stops the exploration there, so it must be certain.
 _TOUCH = 1e-5
-#: Relaxation of the other rows in the per-row redundancy test (same reason: a row is dropped
-#: only when it is certainly redundant; a facet smaller than this may be lost, growing the
-#: region by at most about this much, within the location tolerance).
-_REDUNDANCY_RELAX = 1e-5
+#: HiGHS (second opinions and fallbacks only) with tolerances far below tol.
+_HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
+#: Width of the band below tol in which a daqp Chebyshev radius is double-checked by HiGHS.
+_LP_FUZZ = 1e-6
+#: A row is dropped as redundant only when the LP maximum of its left-hand side over the other
+#: rows is below its right-hand side by this much (scaled units; the LP's accuracy on thin
+#: slabs is a few 1e-7).
+_REDUNDANCY_SLOP = 1e-6
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
@@ -382,116 +386,6 @@ class _Counter:
         self.qps = 0
 
 
-def _merge_parallel(A, bu, bl, nb):
-    """Merge general rows whose normals agree up to sign into two-sided rows.
-
-    Rows whose unit normals are within about 1.4e-7 rad of each other (|cos| ≥ 1 - 1e-14) are
-    put in the group of the first such row and expressed with its normal; the hyperplanes move
-    by at most ~4e-7 in the scaled box (below the tolerances this oracle is used with).
-    Returns (A, bu, bl) with the simple bounds untouched, or (None, ...) when some group's
-    lower bound exceeds its upper bound.
-    """
-    if A.shape[0] < 2:
-        return A, bu, bl
-    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
-    U = A / norms[:, None]
-    G = U @ U.T
-    close = np.abs(G) >= 1.0 - 1e-14
-    rep = np.argmax(close, axis=1)  # first row close to each row (itself at the latest)
-    if np.all(rep == np.arange(len(rep))):
-        return A, bu, bl
-    sgn = np.sign(G[np.arange(len(rep)), rep])
-    up = bu[nb:] / norms
-    lo = bl[nb:] / norms
-    # In the representative's orientation: lower ≤ U[rep]·x ≤ upper.
-    cu = np.where(sgn > 0, up, -lo)
-    cl = np.where(sgn > 0, lo, -up)
-    reps, inv = np.unique(rep, return_inverse=True)
-    g = len(reps)
-    gu = np.full(g, np.inf)
-    gl = np.full(g, -np.inf)
-    np.minimum.at(gu, inv, cu)
-    np.maximum.at(gl, inv, cl)
-    if np.any(gl > gu):
-        return None, None, None
-    gu = np.minimum(gu, _INF)
-    gl = np.maximum(gl, -_INF)
-    return U[reps], np.concatenate([bu[:nb], gu]), np.concatenate([bl[:nb], gl])
-
-
-def _daqp_feasible(A, bu, bl, nb, nv, accept=1e-5):
-    """Is {x : bl ≤ (x[:nb]; A x) ≤ bu} non-empty? Robust wrapper around daqp's LDP.
-
-    ``nb`` leading entries of ``bu``/``bl`` are simple bounds on the first ``nb`` variables
-    (``nv`` variables in all). daqp with a very tight primal tolerance is accurate when it
-    finds a point, but on thin slabs bounded by (nearly) opposite rows, which the study's
-    problem is full of, it can report infeasibility wrongly. So an "infeasible" answer is
-    re-checked with daqp's default tolerance (1e-6): infeasible there means infeasible; a
-    point found there that violates the rows by at most ``accept`` counts as feasible (callers
-    for whom over-inclusion is safe pass a generous ``accept``); otherwise one more tight solve
-    starting from that point decides.
-
-    Returns (feasible, x, exact) where ``exact`` is False when the answer rests on the loose
-    point only.
-    """
-    H, f = _EYE[nv], _ZEROS[nv]
-    sense = np.zeros(len(bu), dtype=np.int32)
-    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
-    if flag == 1:
-        return True, x, True
-    # Rows with the same normal up to sign (slabs, repeated hyperplanes: common here) confuse
-    # daqp; merge each such group into one two-sided row and ask again.
-    A, bu, bl = _merge_parallel(A, bu, bl, nb)
-    if A is None:
-        return False, None, True  # a slab of negative width
-    sense = np.zeros(len(bu), dtype=np.int32)
-    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
-    if flag == 1:
-        return True, x, True
-    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense)
-    if flag != 1:
-        return False, None, True
-    ax = A @ x
-    viol = max(
-        float(np.max(ax - bu[nb:], initial=-np.inf)),
-        float(np.max(bl[nb:] - ax, initial=-np.inf)),
-        float(np.max(x[:nb] - bu[:nb], initial=-np.inf)),
-        float(np.max(bl[:nb] - x[:nb], initial=-np.inf)),
-    )
-    if viol <= 1e-10:
-        return True, x, True
-    x2, _, flag, _ = daqp.solve(H, -x, A, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
-    if flag == 1:
-        return True, x2, True
-    return viol <= accept, x, False
-
-
-def _ldp_feasible(R, r, margin, n, counter, box=True, accept=1e-5):
-    """Is {θ̃ : R θ̃ ≤ r - margin, -1 + margin ≤ θ̃ ≤ 1 - margin} non-empty? Rows of R unit norm.
-
-    Returns (feasible, point). With ``margin = tol`` this asks whether the region holds a ball
-    of radius tol (its Chebyshev radius is ≥ tol); with a small negative margin whether it is
-    non-empty at all. ``box=False`` leaves the box out (when it is among the rows).
-    """
-    counter.lps += 1
-    k = R.shape[0]
-    if box:
-        if margin >= 1.0:
-            return False, None
-        bu = np.concatenate([np.full(n, 1.0 - margin), r - margin])
-        bl = np.concatenate([np.full(n, -1.0 + margin), np.full(k, -_INF)])
-    else:
-        bu = r - margin
-        bl = np.full(k, -_INF)
-    ok, x, exact = _daqp_feasible(R, bu, bl, n if box else 0, n, accept)
-    if ok and not exact and margin > 0:
-        # Only a loose point: decide thickness by the Chebyshev LP in HiGHS (rare, slow).
-        counter.lps += 1
-        _, rad = _chebyshev_highs(R, r, n, box)
-        ok = rad >= margin
-    return ok, x
-
-
 _EYE = {n: np.eye(n) for n in range(1, 64)}
 _ZEROS = {n: np.zeros(n) for n in range(1, 64)}
 
@@ -512,6 +406,7 @@ def _chebyshev_highs(R, r, n, box):
         b_ub=r,
         bounds=[(None, None)] * (n + 1),
         method="highs",
+        options=_HIGHS_OPTIONS,
     )
     if res.status != 0:
         return None, -np.inf
@@ -521,33 +416,56 @@ def _chebyshev_highs(R, r, n, box):
 def _chebyshev(R, r, n, counter):
     """Chebyshev ball of {θ̃ : R θ̃ ≤ r} (unit rows; the box must be among the rows).
 
-    Returns (centre (n,), radius). An LP in (θ̃, ρ): max ρ s.t. R θ̃ + ρ ≤ r, solved by daqp's
-    proximal-point LP mode.
+    Returns (centre (n,), radius). An LP in (θ̃, ρ): max ρ s.t. R θ̃ + ρ ≤ r.
+    """
+    y = _max_last(np.hstack([R, np.ones((R.shape[0], 1))]), r, counter)
+    return y[:n], float(y[n])
+
+
+def _max_last(Ar, br, counter):
+    """argmax of the last variable s.t. Ar y ≤ br (feasible and bounded by construction).
+
+    daqp's proximal-point LP mode (about 50 µs here); HiGHS if daqp does not finish.
     """
     counter.lps += 1
-    k = R.shape[0]
-    Ar = np.hstack([R, np.ones((k, 1))])
-    f = np.zeros(n + 1)
+    k, nv = Ar.shape
+    f = np.zeros(nv)
     f[-1] = -1.0
-    x, _, flag, _ = daqp.solve(
-        np.zeros((n + 1, n + 1)),
+    y, _, flag, _ = daqp.solve(
+        _ZEROS2[nv],
         f,
         Ar,
-        r,
+        br,
         np.full(k, -_INF),
         np.zeros(k, dtype=np.int32),
         eps_prox=1e-2,
         primal_tol=_DAQP_PRIMAL_TOL,
     )
     if flag != 1:
-        # Fall back to HiGHS (slower, robust).
         from scipy.optimize import linprog
 
         res = linprog(
-            f, A_ub=Ar, b_ub=r, bounds=[(None, None)] * n + [(None, None)], method="highs"
+            f, A_ub=Ar, b_ub=br, bounds=[(None, None)] * nv, method="highs", options=_HIGHS_OPTIONS
         )
-        x = res.x
-    return x[:n], float(x[n])
+        y = res.x if res.status == 0 else np.concatenate([np.zeros(nv - 1), [-np.inf]])
+    return y
+
+
+def _region_radius(R, r, n, counter):
+    """Chebyshev ball of {θ̃ : R θ̃ ≤ r} ∩ [-1, 1]ⁿ (unit rows): (centre, radius).
+
+    The radius is negative when the set is empty: then -radius is the smallest uniform
+    relaxation of the rows (and the box) that makes it non-empty. This one number decides
+    everything in the exploration (kept: radius ≥ tol; non-empty: radius ≥ -_TOUCH), and the
+    LP behind it is always feasible and bounded, so no solver has to detect infeasibility:
+    daqp's least-distance solves do that unreliably on the thin slabs of the study's problem.
+    Rows that hold on the whole box cannot touch a ball inside it and are left out.
+    """
+    need = r - np.abs(R).sum(axis=1) < 0
+    eye = np.eye(n)
+    return _chebyshev(
+        np.vstack([R[need], eye, -eye]), np.concatenate([r[need], np.ones(2 * n)]), n, counter
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -668,31 +586,33 @@ def _bits(x):
 def _pair_compatibility(nrm, counter):
     """Which constraints can be active, and which pairs can be active together, in the box.
 
-    One feasibility problem in (θ̃, v) per constraint and per pair of possible constraints:
-    ``M v - E θ̃ ≤ d`` with the chosen rows as equalities, the parameter rows and the box.
-    The rows are relaxed by ``_TOUCH`` so that numerical noise never prunes a real pair.
+    One small LP in (θ̃, v) per constraint and per pair of possible constraints: the least
+    uniform relaxation of ``M v - E θ̃ ≤ d`` (with the chosen rows active), the parameter rows
+    and the box that makes them feasible; a pair is pruned when that exceeds ``_TOUCH``.
 
     Returns (possible: int bit mask, compat: list of int bit masks, pruned pairs count).
     """
     m, nz = nrm.M.shape
     n = nrm.E.shape[1]
     p = len(nrm.t)
-    A = np.vstack([np.hstack([-nrm.E, nrm.M]), np.hstack([nrm.T, np.zeros((p, nz))])])
-    rown = np.linalg.norm(A, axis=1)
-    bu0 = np.concatenate(
-        [np.ones(n) + _TOUCH, np.full(nz, _INF), np.concatenate([nrm.d, nrm.t]) + _TOUCH * rown]
+    # Rows of the LP in y = (θ̃, v, ρ): every constraint, the parameter rows and the box with
+    # +ρ·‖row‖ (ρ < 0 relaxes them); the chosen constraints also as ≥ (the "active" band).
+    A = np.vstack(
+        [
+            np.hstack([-nrm.E, nrm.M]),
+            np.hstack([nrm.T, np.zeros((p, nz))]),
+            np.hstack([np.eye(n), np.zeros((n, nz))]),
+            np.hstack([-np.eye(n), np.zeros((n, nz))]),
+        ]
     )
-    bl0 = np.concatenate([-np.ones(n) - _TOUCH, np.full(nz, -_INF), np.full(m + p, -_INF)])
-    off = n + nz
+    b = np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
+    rown = np.linalg.norm(A, axis=1)
+    base = np.hstack([A, rown[:, None]])
 
     def feasible(ids):
-        counter.lps += 1
-        bu = bu0.copy()
-        bl = bl0.copy()
-        for i in ids:
-            # "Active" as a thin two-sided band rather than an equality (a relaxation: safe).
-            bl[off + i] = nrm.d[i] - _TOUCH * rown[i]
-        return _daqp_feasible(A, bu, bl, n + nz, n + nz)[0]  # over-inclusion is safe
+        band = np.hstack([-A[ids], rown[ids, None]])
+        rho = _max_last(np.vstack([base, band]), np.concatenate([b, -b[ids]]), counter)[-1]
+        return rho >= -_TOUCH  # relaxed by _TOUCH: never prunes a real pair
 
     can = [feasible([i]) for i in range(m)]
     possible = 0
@@ -782,6 +702,7 @@ def _feasible_parameter(nrm, counter):
         b_ub=b,
         bounds=[(None, None)] * (n + nz) + [(0.0, 1.0)],
         method="highs",
+        options=_HIGHS_OPTIONS,
     )
     if res.status != 0 or res.x[-1] < 0:
         return None
@@ -845,22 +766,16 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                     state["lex"] += 1
                     explore_up = explore_down = True
                 elif status == "ok":
-                    thick, x = _ldp_feasible(R, r, tol, n, counter)
-                    touch = thick
-                    if not thick:
-                        touch, _ = _ldp_feasible(R, r, -_TOUCH, n, counter)
-                        if touch:
-                            # Second opinion on thickness: the least-distance test can miss a
-                            # thin slab a little thicker than tol; the Chebyshev LP decides.
-                            need = r - np.abs(R).sum(axis=1) < 0
-                            eye = np.eye(n)
-                            x, rad = _chebyshev(
-                                np.vstack([R[need], eye, -eye]),
-                                np.concatenate([r[need], np.ones(2 * n)]),
-                                n,
-                                counter,
-                            )
-                            thick = rad >= tol
+                    x, rad = _region_radius(R, r, n, counter)
+                    if tol - _LP_FUZZ <= rad < tol:
+                        # daqp's LP can be a few 1e-7 low on thin slabs: near the threshold,
+                        # HiGHS decides too (the larger radius counts).
+                        counter.lps += 1
+                        x2, rad2 = _chebyshev_highs(R, r, n, box=True)
+                        if x2 is not None and rad2 > rad:
+                            x, rad = x2, rad2
+                    thick = rad >= tol
+                    touch = rad >= -_TOUCH
                     if thick:
                         kept.append((mask, act, x))
                         if max_regions is not None and len(kept) > max_regions:
@@ -1152,11 +1067,9 @@ def _minimal_rows(R, r, n, counter, rng):
     2. One LP gives the Chebyshev ball (redundant rows do not change it).
     3. Rays from its centre in random directions certify the rows they hit first as facets
        (vectorised, no solve).
-    4. Each row still undecided is kept iff {R_j θ̃ ≤ r_j + δ (j ≠ i), R_i θ̃ ≥ r_i + 1e-9}
-       is non-empty (δ = _REDUNDANCY_RELAX): one least-distance problem each, on one set of
-       arrays whose bounds are switched in place (two-sided rows: no matrix is rebuilt). A
-       redundant row is switched off for the later tests (dropping a redundant row does not
-       change the polytope).
+    4. Each row still undecided is dropped iff max R_i θ̃ over the other remaining rows is
+       below r_i (minus _REDUNDANCY_SLOP): one small LP each; a dropped row leaves the later
+       tests too (dropping a redundant row does not change the polytope).
     5. The bounding box of the result (2·nθ small LPs).
 
     Returns (R_min, r_min, centre (n,), radius, bbox (2, n)), all in scaled units.
@@ -1180,18 +1093,15 @@ def _minimal_rows(R, r, n, counter, rng):
     alive = np.ones(k, dtype=bool)
     facet = np.zeros(k, dtype=bool)
     facet[first[clear]] = True
-    bu = rn + _REDUNDANCY_RELAX
-    bl = np.full(k, -_INF)
     for i in np.flatnonzero(~facet):
-        bu[i] = _INF
-        bl[i] = rn[i] + 1e-9
-        counter.lps += 1
-        ok = _daqp_feasible(Rn, bu, bl, 0, n)[0]  # "feasible" keeps the row: safe
-        bl[i] = -_INF
-        if ok:
-            bu[i] = rn[i] + _REDUNDANCY_RELAX  # a facet: restore
-        else:
-            alive[i] = False  # redundant: stays switched off
+        # Row i is redundant iff max R_i θ̃ over the other (alive) rows is ≤ r_i. The LP can
+        # be off by a few 1e-7 on thin slabs, so a row is dropped only when the maximum is
+        # below r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet
+        # is never dropped.
+        alive[i] = False
+        x, ok = _lp_min(Rn[alive], rn[alive], -Rn[i], n, counter)
+        if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
+            alive[i] = True
     Rm, rm = Rn[alive], rn[alive]
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: ask HiGHS as well, keep the larger
