@@ -43,8 +43,10 @@ __all__ = ["FastLaw"]
 _SINGLE_BLOCK_ROWS = 1024
 #: Slack above -_TIE counts as really inside (the rule of dipctl.regions.choose_region).
 _TIE = getattr(_regions, "_TIE", 1e-12)
-#: States per chunk in the batched evaluation (bounds the temporaries to a few MB).
-_BATCH_ROWS = 2048
+#: States per chunk in the batched evaluation: about this many row values at once (a few MB).
+_BATCH_ENTRIES = 600_000
+#: Largest memory (bytes, estimated) for the tree leaves' packed copies of their regions' rows.
+_MAX_TREE_BYTES = 64_000_000
 
 
 class _Block:
@@ -66,8 +68,12 @@ class _Block:
         u0 law offsets (``law_g[:, 0]``).
     """
 
-    def __init__(self, partition, ids, law_F0, law_g0):
+    def __init__(self, partition, ids, law_F0, law_g0, exact=None):
         p = partition
+        # The exact rule for the states the fast pass cannot decide: Partition.locate itself
+        # when the block is the whole of a partition located with its tree, else locate_all
+        # on the block's own rows (the same answer as the tree's leaf).
+        self.exact = exact
         ids = np.asarray(ids, dtype=np.int64)
         k = len(ids)
         counts = p.offsets[ids + 1] - p.offsets[ids]
@@ -127,6 +133,8 @@ class _Block:
 
     def _nearest(self, x):
         """No region really contains x: the nearest one within tol (choose_region's rule)."""
+        if self.exact is not None:
+            return int(self.exact(x))
         with np.errstate(all="ignore"):
             slack = self.b_loc - self.A_loc @ x
         worst = np.minimum.reduceat(slack, self.off_loc[:-1])
@@ -178,6 +186,29 @@ class _Block:
         j = np.argmin(o, axis=1)
         return j, o[np.arange(n), j] == 0
 
+    def _f32_pass(self, Xs, AT32, bt, W, row_l1, bt_max):
+        """Float32 pass: first region (n,), surely that region (n,), surely none (n,).
+
+        ``bt`` holds ``b + 1e-12``; ``eps`` bounds float32's rounding of ``A x`` (about 30 times
+        ``ntheta * 2^-24 * sum_j |a_j x_j|``, plus the thresholds' own rounding).
+        """
+        m = Xs.shape[0]
+        scale = float(np.abs(Xs).max(initial=0.0))
+        eps = 4e-6 * (row_l1 * scale + bt_max + self.tol)
+        S = Xs.astype(np.float32) @ AT32  # (m, rows)
+        j_lo, in_lo = self._first_words(S > (bt - eps).astype(np.float32), m, W)
+        j_hi, in_hi = self._first_words(S > (bt + eps).astype(np.float32), m, W)
+        sure = (j_lo == j_hi) & in_lo  # certainly inside region j_lo, the first one
+        # For the others: does every region have a slack surely below -tol (no region within
+        # tol either, so the answer is surely "none")?
+        surely_none = np.zeros(m, dtype=bool)
+        rest = np.flatnonzero(~sure)
+        if len(rest):
+            _, in_far = self._first_words(S[rest] > (bt + self.tol + eps).astype(np.float32),
+                                          len(rest), W)
+            surely_none[rest] = ~in_far
+        return j_lo, sure, surely_none
+
     def first_batch(self, X):
         """Positions (-1 outside) and u0 values (NaN outside) for X of shape (n, ntheta).
 
@@ -196,29 +227,38 @@ class _Block:
         with np.errstate(invalid="ignore"):
             inbox = (X >= self.lower).all(axis=1) & (X <= self.upper).all(axis=1)
         fast = np.flatnonzero(inbox)
-        redo = np.flatnonzero(~inbox)
+        outside = np.flatnonzero(~inbox)
+        redo = [np.zeros(0, dtype=np.int64)]
         if len(fast):
+            # Inside the box: the rows that are not box faces suffice.
             Xf = X if len(fast) == n else X[fast]
-            scale = float(np.abs(Xf).max(initial=0.0))
-            # |error| <= ~ntheta * 2^-24 * sum_j |a_j x_j| (+ the thresholds' own rounding);
-            # eps is about 30 times that bound.
-            eps = 4e-6 * (self.row_l1_2 * scale + self.bt_max_2)
-            S = Xf.astype(np.float32) @ self.AT2_32  # (m, k*P2)
-            m = len(fast)
-            j_lo, in_lo = self._first_words(S > (self.bt2 - eps).astype(np.float32), m, self.W2)
-            j_hi, in_hi = self._first_words(S > (self.bt2 + eps).astype(np.float32), m, self.W2)
-            sure = (j_lo == j_hi) & in_lo  # certainly inside region j_lo, the first one
-            del in_hi
-            j[fast[sure]] = j_lo[sure]
-            unsure = fast[~sure]
-            if len(unsure):
-                redo = np.concatenate([redo, unsure])
+            jf, sure, none = self._f32_pass(Xf, self.AT2_32, self.bt2, self.W2,
+                                            self.row_l1_2, self.bt_max_2)
+            j[fast[sure]] = jf[sure]  # (surely-none states keep -1)
+            redo.append(fast[~sure & ~none])
+        if len(outside):
+            # Outside the box (but near it, a region may still be within tol): every row, and
+            # a third threshold that proves "no region within tol" for most of these states.
+            Xo = X[outside]
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(Xo).all(axis=1) & (np.abs(Xo).max(axis=1) < 1e18)
+            redo.append(outside[~ok])
+            out_ok, Xo = outside[ok], Xo[ok]
+            if len(out_ok):
+                jo, sure, none = self._f32_pass(Xo, self.AT32, self.bt, self.W, self.row_l1,
+                                                self.bt_max)
+                j[out_ok[sure]] = jo[sure]  # (surely-none states keep -1)
+                redo.append(out_ok[~sure & ~none])
+        redo = np.concatenate(redo)
         if len(redo):
             # Exactly as Partition.locate: the lowest region really containing the state, else
             # the nearest within tol, else none.
             with np.errstate(all="ignore"):  # inf * 0 in a non-finite state
-                j[redo] = _regions.locate_all(self.A_loc, self.b_loc, self.off_loc, X[redo],
-                                              self.tol)
+                if self.exact is not None:  # the whole partition: block position = index
+                    j[redo] = self.exact(X[redo])
+                else:
+                    j[redo] = _regions.locate_all(self.A_loc, self.b_loc, self.off_loc,
+                                                  X[redo], self.tol)
         inside = j >= 0
         jj = np.maximum(j, 0)
         # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
@@ -242,7 +282,8 @@ class FastLaw:
         True when the partition is large enough for the k-d tree.
     """
 
-    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS):
+    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS,
+                 max_tree_bytes=_MAX_TREE_BYTES):
         p = partition
         self.n_regions = int(p.n_regions)
         self.ntheta = int(p.ntheta)
@@ -257,13 +298,28 @@ class FastLaw:
             return
         counts = np.diff(p.offsets)
         padded = int(self.n_regions * 8 * math.ceil(counts.max() / 8))
-        if padded <= single_block_rows:
-            self._blocks = [_Block(p, np.arange(self.n_regions), law_F0, law_g0)]
+        tree = p.search_tree() if padded > single_block_rows else None
+        if tree is not None:
+            # The tree's leaves each get their own packed copy of their candidates' rows: on
+            # partitions of long thin regions (the cart-bounded problems) nearly every region
+            # is listed in every leaf and the copies would take gigabytes. Then one block over
+            # all regions is used instead (its exact path is Partition.locate itself, so the
+            # answers stay those of the tree).
+            leaves = np.flatnonzero(tree.split_dim < 0)
+            packed = 0
+            for node in leaves:
+                cand = tree.items[tree.leaf_start[node] : tree.leaf_stop[node]]
+                if len(cand):
+                    packed += len(cand) * 8 * math.ceil(int(counts[cand].max()) / 8)
+            if packed * self.ntheta * 8 * 3 > max_tree_bytes:
+                tree = None
+        if tree is None:
+            exact = p.locate if self.n_regions >= p.TREE_MIN_REGIONS else None
+            self._blocks = [_Block(p, np.arange(self.n_regions), law_F0, law_g0, exact)]
             return
         # Large partition: the partition's own k-d tree over the bounding boxes, so that every
         # state is checked against the same candidate regions as in Partition.locate.
         self.uses_tree = True
-        tree = p.search_tree()
         self._tree = tree
         # Plain lists: a Python walk indexes lists much faster than numpy arrays.
         self._dim = tree.split_dim.tolist()
@@ -357,11 +413,12 @@ class FastLaw:
             return idx, u
         if not self.uses_tree:
             blk = self._blocks[0]
-            for s in range(0, n, _BATCH_ROWS):
-                j, uu = blk.first_batch(X[s : s + _BATCH_ROWS])
+            step = max(16, _BATCH_ENTRIES // blk.nrows)
+            for s in range(0, n, step):
+                j, uu = blk.first_batch(X[s : s + step])
                 ok = j >= 0
-                idx[s : s + _BATCH_ROWS] = np.where(ok, blk.ids[np.maximum(j, 0)], -1)
-                u[s : s + _BATCH_ROWS] = uu
+                idx[s : s + step] = np.where(ok, blk.ids[np.maximum(j, 0)], -1)
+                u[s : s + step] = uu
             return idx, u
         # Tree: descend vectorised, then evaluate each leaf's points with its block.
         leaf = self._tree.leaves(X)
@@ -373,8 +430,9 @@ class FastLaw:
             if b < 0:
                 continue
             blk = self._blocks[b]
-            for s in range(0, len(group), _BATCH_ROWS):
-                g = group[s : s + _BATCH_ROWS]
+            step = max(16, _BATCH_ENTRIES // blk.nrows)
+            for s in range(0, len(group), step):
+                g = group[s : s + step]
                 j, uu = blk.first_batch(X[g])
                 idx[g] = np.where(j >= 0, blk.ids[np.maximum(j, 0)], -1)
                 u[g] = uu
