@@ -45,6 +45,9 @@ _SINGLE_BLOCK_ROWS = 1024
 _TIE = getattr(_regions, "_TIE", 1e-12)
 #: States per chunk in the batched evaluation: about this many row values at once (a few MB).
 _BATCH_ENTRIES = 600_000
+#: Blocks with more padded rows than this search one state in two stages (8 rows per region
+#: first, then the survivors' other rows).
+_TWO_STAGE_ROWS = 4096
 #: Largest memory (bytes, estimated) for the tree leaves' packed copies of their regions' rows.
 _MAX_TREE_BYTES = 64_000_000
 
@@ -108,14 +111,54 @@ class _Block:
         # Single-state buffers and views into them (allocated once).
         self.buf = np.empty(k * P + k)
         self.rows = self.buf[: k * P]
+        self.laws = self.buf[k * P :]  # u0 law values F0 x of every region, after first()
+        self.two_stage = k * P > _TWO_STAGE_ROWS
+        if self.two_stage:
+            self._init_two_stage(p, ids, law_F0)
         self.viol = np.empty(k * P, dtype=bool)
         words = self.viol.view(np.uint64).reshape(k, self.W)
         self.words = words
         self.word_cols = [words[:, w] for w in range(self.W)]
         self.ored = np.empty(k, dtype=np.uint64)
 
+    def _init_two_stage(self, p, ids, law_F0):
+        """Stage 1 of the one-state search in big blocks: each region's 8 rows most often
+        violated at random states in the box (one word per region), and the u0 laws."""
+        k, nth = len(ids), p.ntheta
+        rng = np.random.default_rng(0)
+        Xs = rng.uniform(p.lower, p.upper, (256, nth))
+        M1 = np.zeros((k * 8 + k, nth))
+        bt1 = np.full(k * 8, np.inf)
+        for i, r in enumerate(ids):
+            a, e = int(p.offsets[r]), int(p.offsets[r + 1])
+            hits = (Xs @ p.A[a:e].T > p.b[a:e]).sum(axis=0)
+            top = a + np.argsort(-hits, kind="stable")[:8]
+            M1[i * 8 : i * 8 + len(top)] = p.A[top]
+            bt1[i * 8 : i * 8 + len(top)] = p.b[top] + _TIE
+        M1[k * 8 :] = law_F0[ids]
+        self.M1, self.bt1 = M1, bt1
+        self.buf1 = np.empty(k * 8 + k)
+        self.rows1 = self.buf1[: k * 8]
+        self.laws = self.buf1[k * 8 :]
+        self.viol1 = np.empty(k * 8, dtype=bool)
+        self.words1 = self.viol1.view(np.uint64)
+        self.btl = self.b_loc + _TIE
+        self.off_list = self.off_loc.tolist()
+
+    def _first_two_stage(self, x):
+        np.dot(self.M1, x, out=self.buf1)
+        np.greater(self.rows1, self.bt1, out=self.viol1)
+        A, btl, off = self.A_loc, self.btl, self.off_list
+        for j in np.flatnonzero(self.words1 == 0).tolist():  # survivors, ascending
+            a, e = off[j], off[j + 1]
+            if not (A[a:e] @ x > btl[a:e]).any():
+                return j
+        return self._nearest(x)
+
     def first(self, x):
-        """Position in the block of the first region containing x, or -1 (fills ``buf``)."""
+        """Position in the block of the first region containing x, or -1 (fills ``laws``)."""
+        if self.two_stage:
+            return self._first_two_stage(x)
         np.dot(self.M, x, out=self.buf)
         np.greater(self.rows, self.bt, out=self.viol)
         cols = self.word_cols
@@ -375,7 +418,7 @@ class FastLaw:
         j = blk.first(x)
         if j < 0:
             return self._nan
-        return float(blk.buf[blk.nrows + j]) + blk.g[j]
+        return float(blk.laws[j]) + blk.g[j]
 
     def locate(self, x) -> int:
         """Region index at one state (lowest on shared facets), -1 outside."""

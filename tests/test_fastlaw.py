@@ -114,3 +114,22 @@ def test_empty_and_outside():
     assert law.u0_batch(np.zeros((0, p.ntheta))).shape == (0,)
     with pytest.raises(ValueError):
         law.u0_batch(np.zeros((3, p.ntheta + 1)))
+
+
+def test_two_stage_search_matches(study_partition, monkeypatch):
+    # Big blocks search one state in two stages; force it on small partitions.
+    from dipctl import fastlaw
+
+    monkeypatch.setattr(fastlaw, "_TWO_STAGE_ROWS", 0)
+    for p in (study_partition, random_partition(1)):
+        law = FastLaw.from_partition(p)
+        assert law._blocks[0].two_stage
+        check_same(p, law, states(p, 2000))
+
+
+def test_big_tree_falls_back_to_one_block(monkeypatch):
+    # When the tree leaves' copies would be too big, one block is used; same answers.
+    p = random_partition(2)
+    law = FastLaw.from_partition(p, single_block_rows=0, max_tree_bytes=0)
+    assert not law.uses_tree and law._blocks[0].exact is not None
+    check_same(p, law, states(p, 2000))
