@@ -38,6 +38,9 @@ from dipctl import regions as _regions
 
 __all__ = ["FastLaw"]
 
+_dot = np.dot
+_greater = np.greater
+
 #: Partitions with at most this many padded rows are checked in one block (no tree): one
 #: matvec over every region is then cheaper than walking a tree.
 _SINGLE_BLOCK_ROWS = 1024
@@ -112,9 +115,13 @@ class _Block:
         self.buf = np.empty(k * P + k)
         self.rows = self.buf[: k * P]
         self.laws = self.buf[k * P :]  # u0 law values F0 x of every region, after first()
+        self.laws_full = self.laws
         self.two_stage = k * P > _TWO_STAGE_ROWS
         if self.two_stage:
             self._init_two_stage(p, ids, law_F0)
+        self.fast_box = (not self.two_stage) and self.W2 == 1 and 2 * nth <= 16
+        if self.fast_box:
+            self._init_fast_box(p, law_F0, ids)
         self.viol = np.empty(k * P, dtype=bool)
         words = self.viol.view(np.uint64).reshape(k, self.W)
         self.words = words
@@ -155,10 +162,41 @@ class _Block:
                 return j
         return self._nearest(x)
 
+    def _init_fast_box(self, p, law_F0, ids):
+        """One-state search for states in the box: the non-face rows (8 per region, one word),
+        then the 2 * ntheta box rows (two words), then the u0 laws -- one matvec, one compare,
+        one argmin, no OR."""
+        k, nth = self.k, p.ntheta
+        A2 = self._A2  # (k*P2, ntheta) float64, P2 == 8
+        box = np.zeros((16, nth))
+        box[:nth] = np.eye(nth)
+        box[nth : 2 * nth] = -np.eye(nth)
+        btbox = np.full(16, np.inf)
+        btbox[:nth] = p.upper
+        btbox[nth : 2 * nth] = -np.asarray(p.lower)
+        self.Mb = np.vstack([A2, box, law_F0[ids]])
+        self.btb = np.concatenate([self.bt2, btbox])
+        nb = k * 8 + 16
+        self.bufb = np.empty(nb + k)
+        self.rowsb = self.bufb[:nb]
+        self.lawsb = self.bufb[nb:]
+        self.violb = np.empty(nb, dtype=bool)
+        self.wordsb = self.violb.view(np.uint64)
+        self.regw = self.wordsb[:k]
+
     def first(self, x):
         """Position in the block of the first region containing x, or -1 (fills ``laws``)."""
         if self.two_stage:
             return self._first_two_stage(x)
+        if self.fast_box:
+            np.dot(self.Mb, x, out=self.bufb)
+            np.greater(self.rowsb, self.btb, out=self.violb)
+            wb, k = self.wordsb, self.k
+            if not (wb[k] or wb[k + 1]):  # x is in the box: face rows hold, skip them
+                self.laws = self.lawsb
+                j = int(self.regw.argmin())
+                return self._nearest(x) if self.regw[j] else j
+        self.laws = self.laws_full
         np.dot(self.M, x, out=self.buf)
         np.greater(self.rows, self.bt, out=self.viol)
         cols = self.word_cols
@@ -210,6 +248,7 @@ class _Block:
             A2[i * P2 : i * P2 + len(rows)] = p.A[rows]
             bt2[i * P2 : i * P2 + len(rows)] = p.b[rows] + _TIE
         self.P2, self.W2 = P2, P2 // 8
+        self._A2 = A2
         self.AT2_32 = np.ascontiguousarray(A2.T).astype(np.float32)
         self.bt2 = bt2
         self.row_l1_2 = float(np.abs(A2).sum(axis=1).max(initial=0.0))
@@ -327,6 +366,10 @@ class FastLaw:
 
     def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS,
                  max_tree_bytes=_MAX_TREE_BYTES):
+        self._setup(partition, single_block_rows, max_tree_bytes)
+        self._bind_fast_box()
+
+    def _setup(self, partition, single_block_rows, max_tree_bytes):
         p = partition
         self.n_regions = int(p.n_regions)
         self.ntheta = int(p.ntheta)
@@ -377,6 +420,14 @@ class FastLaw:
                 self._blocks.append(_Block(p, np.sort(cand), law_F0, law_g0))
         self._block_of = block_of
 
+    def _bind_fast_box(self):
+        """The single block's in-box search data as one tuple (None if it has none)."""
+        self._fb = None
+        if not self.uses_tree and len(self._blocks) == 1 and self._blocks[0].fast_box:
+            b = self._blocks[0]
+            self._fb = (b.Mb, b.bufb, b.rowsb, b.btb, b.violb, b.wordsb, b.k, b.regw, b.lawsb,
+                        b.g)
+
     @classmethod
     def from_partition(cls, partition, **kwargs) -> FastLaw:
         """Precompute the fast evaluator of a :class:`~dipctl.mpqp.Partition`."""
@@ -407,6 +458,17 @@ class FastLaw:
         -------
         float
         """
+        fb = self._fb
+        if fb is not None:
+            # The common case, inlined (every attribute bound once, positional out= args):
+            # one matvec, one compare, two word tests and an argmin.
+            Mb, bufb, rowsb, btb, violb, wb, k, regw, lawsb, g = fb
+            _dot(Mb, x, bufb)
+            _greater(rowsb, btb, violb)
+            if not (wb[k] or wb[k + 1]):
+                j = regw.argmin()
+                if not regw[j]:
+                    return float(lawsb[j]) + g[j]
         if self.uses_tree:
             blk = self._leaf_block(x)
             if blk is None:
