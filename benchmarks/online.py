@@ -58,7 +58,7 @@ def batched(fn, X, repeats=7):
     return best / len(X) * 1e6
 
 
-def c_law(partition, X, key, name, precision="double"):
+def c_law(partition, X, key, name, precision="double", flags=("-O2",)):
     """ns per evaluation of the exported C law (None if no compiler), and max |u - python|."""
     from dipctl.export_c import export_c
 
@@ -68,7 +68,7 @@ def c_law(partition, X, key, name, precision="double"):
     with tempfile.TemporaryDirectory() as tmp:
         paths = export_c(partition, tmp, scenario_name=name, key=key, precision=precision)
         exe = Path(tmp) / "law"
-        subprocess.run([cc, "-std=c99", "-O2", "-o", str(exe), str(paths[1]), str(paths[2])],
+        subprocess.run([cc, "-std=c99", *flags, "-o", str(exe), str(paths[1]), str(paths[2])],
                        check=True, capture_output=True)
         text = "\n".join(" ".join(repr(float(v)) for v in x) for x in X) + "\n"
         out = subprocess.run([str(exe)], input=text, check=True, capture_output=True,
@@ -78,7 +78,7 @@ def c_law(partition, X, key, name, precision="double"):
         bench = subprocess.run([str(exe), "bench", "200"], input=text, check=True,
                                capture_output=True, text=True).stdout
         ns = float(bench.split()[0])
-    return ns / 1000.0, err, f"{Path(cc).name} -O2, {precision}"
+    return ns / 1000.0, err, f"{Path(cc).name} {' '.join(flags)}, {precision}"
 
 
 def ppopt_online(problem, X):
@@ -143,6 +143,9 @@ def main(argv=None):
                                 sc.name)
     rows["dipctl exported C"] = (c_us, c_us, f"{c_note}; max |du| {c_err:.1e}"
                                  if c_err is not None else c_note)
+    cn, en, nn = c_law(part, X, "", sc.name, flags=("-O2", "-march=native"))
+    rows["dipctl exported C (-march=native)"] = (cn, cn, f"{nn}; max |du| {en:.1e}"
+                                                 if en is not None else nn)
     c32, e32, n32 = c_law(part, X, "", sc.name, precision="float")
     rows["dipctl exported C (float)"] = (c32, c32, f"{n32}; max |du| {e32:.1e}"
                                          if e32 is not None else n32)
