@@ -254,9 +254,9 @@ class _BatchEMPC:
         bad = np.isnan(u)
         if bad.any():
             self.outside += bad
-            if self.ctrl.fallback in ("lqr", "soft"):
+            if self.ctrl.fallback == "lqr":
                 u[bad] = -(X[bad] @ self.KT)[:, 0]
-            else:  # nearest / mpc: the controller's own fallback, one state at a time
+            else:  # soft / nearest / mpc: the controller's own fallback, one state at a time
                 for i in np.flatnonzero(bad):
                     u[i] = float(np.asarray(self.ctrl._fallback(X[i])).reshape(-1)[0])
         return u
