@@ -86,8 +86,10 @@ _ZERO_CONST = 1e-10
 _TOUCH = 1e-5
 #: HiGHS (second opinions and fallbacks only) with tolerances far below tol.
 _HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
-#: Width of the band below tol in which a daqp Chebyshev radius is double-checked by HiGHS.
-_LP_FUZZ = 1e-6
+#: daqp's LP (default settings) returns a feasible point, so its Chebyshev radius is a lower
+#: bound, but on thin slabs it stops up to ~2.2e-6 short of the optimum (measured). In this band
+#: below tol the radius is re-solved accurately (see _refine_radius).
+_LP_FUZZ = 3e-6
 #: A row is dropped as redundant only when the LP maximum of its left-hand side over the other
 #: rows is below its right-hand side by this much (scaled units; the LP's accuracy on thin
 #: slabs is a few 1e-7).
@@ -97,7 +99,7 @@ _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
 #: Use the exploration's empty verdicts to drop rows without an LP (see _known_redundant).
 #: Off: an "empty" verdict from daqp on a thin slab is not certain enough to drop a facet on.
-_USE_EXPLORATION_CERTIFICATES = False
+_USE_EXPLORATION_CERTIFICATES = True
 #: Candidate status in the visited map (exploration) -- used again by the clean-up.
 _QUEUED, _EMPTY, _NONEMPTY, _LICQ = -1, 0, 1, 2
 #: Version of the engine (part of the cache key the lead computes).
@@ -451,6 +453,91 @@ def _max_last(Ar, br, counter):
     return y
 
 
+def _refine_radius(R, r, n, counter, x, rad):
+    """Accurate Chebyshev radius near the threshold: daqp with a tight proximal stopping
+    rule, else HiGHS with tight tolerances; the larger valid value counts."""
+    need = r - np.abs(R).sum(axis=1) < 0
+    eye = np.eye(n)
+    Rb = np.vstack([R[need], eye, -eye])
+    rb = np.concatenate([r[need], np.ones(2 * n)])
+    Ar = np.hstack([Rb, np.ones((len(rb), 1))])
+    f = np.zeros(n + 1)
+    f[-1] = -1.0
+    counter.lps += 1
+    y, _, flag, _ = daqp.solve(
+        _ZEROS2[n + 1],
+        f,
+        Ar,
+        rb,
+        np.full(len(rb), -_INF),
+        np.zeros(len(rb), dtype=np.int32),
+        eps_prox=1e-2,
+        eta_prox=1e-9,
+        primal_tol=_DAQP_PRIMAL_TOL,
+        iter_limit=300,
+    )
+    if flag == 1:
+        return (y[:n], float(y[n])) if y[n] > rad else (x, rad)
+    counter.lps += 1
+    y = _highs_max_last(Ar, rb)
+    if y is not None and y[n] > rad:
+        return y[:n], float(y[n])
+    return x, rad
+
+
+_HIGHS = {}
+
+
+def _highs_max_last(Ar, br):
+    """max of the last variable s.t. Ar y ≤ br, by HiGHS through its low-level interface
+    (one reused solver object: ~1 ms a call instead of ~4 ms through ``linprog``).
+    Returns y, or None if HiGHS does not report an optimum."""
+    try:
+        from scipy.optimize._highspy import _core
+    except ImportError:  # private scipy module: fall back to linprog
+        from scipy.optimize import linprog
+
+        f = np.zeros(Ar.shape[1])
+        f[-1] = -1.0
+        res = linprog(
+            f,
+            A_ub=Ar,
+            b_ub=br,
+            bounds=[(None, None)] * Ar.shape[1],
+            method="highs",
+            options=_HIGHS_OPTIONS,
+        )
+        return res.x if res.status == 0 else None
+    h = _HIGHS.get("h")
+    if h is None:
+        h = _core._Highs()
+        h.setOptionValue("output_flag", False)
+        for k, v in _HIGHS_OPTIONS.items():
+            h.setOptionValue(k, v)
+        _HIGHS["h"] = h
+    k, nv = Ar.shape
+    inf = _core.kHighsInf
+    lp = _core.HighsLp()
+    lp.num_col_ = nv
+    lp.num_row_ = k
+    cost = np.zeros(nv)
+    cost[-1] = -1.0
+    lp.col_cost_ = cost
+    lp.col_lower_ = np.full(nv, -inf)
+    lp.col_upper_ = np.full(nv, inf)
+    lp.row_lower_ = np.full(k, -inf)
+    lp.row_upper_ = np.asarray(br, dtype=float)
+    lp.a_matrix_.format_ = _core.MatrixFormat.kColwise
+    lp.a_matrix_.start_ = np.arange(0, (nv + 1) * k, k, dtype=np.int32)
+    lp.a_matrix_.index_ = np.tile(np.arange(k, dtype=np.int32), nv)
+    lp.a_matrix_.value_ = np.ascontiguousarray(Ar.T).ravel()
+    h.passModel(lp)
+    h.run()
+    if h.getModelStatus() != _core.HighsModelStatus.kOptimal:
+        return None
+    return np.asarray(h.getSolution().col_value)
+
+
 def _region_radius(R, r, n, counter):
     """Chebyshev ball of {θ̃ : R θ̃ ≤ r} ∩ [-1, 1]ⁿ (unit rows): (centre, radius).
 
@@ -768,12 +855,7 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
                 elif status == "ok":
                     x, rad = _region_radius(R, r, n, counter)
                     if tol - _LP_FUZZ <= rad < tol:
-                        # daqp's LP can be a few 1e-7 low on thin slabs: near the threshold,
-                        # HiGHS decides too (the larger radius counts).
-                        counter.lps += 1
-                        x2, rad2 = _chebyshev_highs(R, r, n, box=True)
-                        if x2 is not None and rad2 > rad:
-                            x, rad = x2, rad2
+                        x, rad = _refine_radius(R, r, n, counter, x, rad)
                     thick = rad >= tol
                     touch = rad >= -_TOUCH
                     if thick:
