@@ -23,30 +23,41 @@ Algorithm (after Arnström and Axehill, 2024; our own implementation)
 2. **Start.** One QP (daqp) at the box centre gives the first active set; if the centre is
    infeasible, the Chebyshev centre of the feasible set in (θ, v) space is used. If no parameter
    in the box is feasible, the result has 0 regions (no error is raised).
-3. **Prune pairs.** For every constraint, and every pair, one small feasibility problem in (θ, v)
-   decides whether it can be active (together) anywhere in the box. Active sets with an
-   impossible pair are never generated.
-4. **Explore the graph of active sets** (bit masks in a visited set). For a candidate A:
+3. **Prune pairs.** For every constraint, and every pair, one small LP in (θ, v) decides
+   whether it can be active (together) anywhere in the box. Active sets with an impossible
+   pair are never generated.
+4. **Explore the graph of active sets** (bit masks in a visited map). For a candidate A:
    if :math:`|A| > n_z` or the Cholesky factor of :math:`M_AM_A^T` has a diagonal below
    ``_LICQ_TOL`` (LICQ fails), no region is computed but its subsets ``A \ {i}`` are queued: that
    is how neighbours that differ by a swap (the normal case when :math:`|A| = n_z`) or across a
    degenerate facet are reached. Otherwise the multipliers
    :math:`\lambda_A(\tilde\theta) = -(M_AM_A^T)^{-1}(d_A + E_A\tilde\theta) \ge 0` and the
-   inactive slacks define the region; one least-distance problem (daqp) on the region shrunk by
-   ``tol`` decides whether it holds a ball of radius ``tol`` (then it is **kept**); if not, a
-   second one on the region itself decides whether it is non-empty but thin (a lower-dimensional
-   face of the partition: not stored, but explored, so that neighbours differing by several
-   constraints at once are reached through it). Kept and thin candidates queue their subsets and
-   their pair-compatible supersets; empty ones queue nothing.
+   inactive slacks define the region, and ONE LP gives its Chebyshev radius ρ (negative when the
+   region is empty: then -ρ is the least uniform relaxation that makes it non-empty). ρ ≥ tol:
+   the region is **kept**; -1e-5 ≤ ρ < tol: it is thin or a lower-dimensional face of the
+   partition (not stored, but explored, so that neighbours differing by several constraints at
+   once are reached through it); ρ < -1e-5: empty. Kept and thin candidates queue their subsets
+   and their pair-compatible supersets (constraints whose slack is positive on the whole box
+   excepted); empty ones queue nothing. Rows whose multiplier or slack vanishes identically
+   (weakly active everywhere; several bases of one degenerate vertex) are decided by a
+   lexicographic perturbation, so that exactly one of several coinciding regions is kept.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
    contains, and restart the exploration from any active set not found yet (counted in
-   ``stats["repairs"]``; it is 0 on every problem we know of, and the check is cheap).
-6. **Clean up** the kept regions only: rows that hold on the whole box are dropped at once, the
-   rest go through daqp's minimal-representation routine; the Chebyshev ball is computed.
+   ``stats["repairs"]``).
+6. **Clean up** the kept regions only: rows already shown redundant by the exploration (their
+   neighbour across the would-be facet was empty) and rows that hold on the whole box are
+   dropped without an LP; rays from the Chebyshev centre certify some facets; every other row
+   gets one LP (max of its left-hand side over the other rows). Bounding boxes (2·nθ LPs) are
+   kept for the point-location tree. The law z(θ) is computed in the original coordinates by a
+   null-space KKT solve with iterative refinement (H⁻¹ is never formed).
 
-All LPs and least-distance problems are solved by daqp (a dual active-set solver in C): a call
-costs 20-70 µs here against 4-5 ms for scipy's ``linprog(method="highs")``, and daqp is accurate
-on these problems when its primal tolerance is tightened (we use 1e-12 on unit-norm rows).
+LPs are solved by daqp (a dual active-set solver in C, here in its proximal-point LP mode): a
+call costs ~50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's
+low-level interface). Every LP is feasible and bounded by construction, because daqp's
+infeasibility detection proved unreliable on the thin slabs (many nearly parallel rows) of the
+study's problem, and daqp's LP optimum is only a lower bound (its point is feasible, but it can
+stop ~2e-6 short on such slabs): radii within 3e-6 below tol are re-solved accurately (daqp
+with a tight proximal stopping rule, then HiGHS with 1e-10 tolerances). QPs are solved by daqp.
 BLAS is limited to one thread while building (threadpoolctl): on small matrices multi-threaded
 BLAS is much slower.
 
