@@ -21,6 +21,13 @@ test: $(STAMP)  ## the whole test suite
 paper: $(STAMP)  ## the study reproduced: report/report.html with figures
 	$(BIN)/dipctl report --format html
 
+bench: $(STAMP)  ## benchmarks (not in the tests): build vs PPOPT, online cost, closed loop
+	$(BIN)/python -m pip install --quiet -e ".[bench]"
+	$(BIN)/python benchmarks/peers.py
+	$(BIN)/python benchmarks/online.py
+	$(BIN)/python benchmarks/closed_loop.py
+	$(BIN)/python benchmarks/complexity.py
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 

@@ -469,6 +469,129 @@ def report(
     _out().print(f"wrote {path}", markup=False, highlight=False)
 
 
+# -- speed: C export and batched sweeps ------------------------------------------------------
+
+
+@app.command("export-c")
+def export_c_cmd(
+    scenario: ScenarioArg = None,
+    out: Annotated[Path, typer.Option("--out", help="Folder for the C files (created).")] = ...,
+    single: Annotated[bool, typer.Option("--float", help="Single precision (default double).")]
+    = False,
+    cache_dir: CacheDirOpt = None,
+    as_json: JsonOpt = False,
+):
+    """Export the explicit law as self-contained C99: header, source and a test program."""
+    from dipctl.export_c import export_c
+    from dipctl.scenario import STATE_NAMES
+
+    def work():
+        sc, res = _build(scenario, cache_dir, False, as_json)
+        paths = export_c(res.partition, out, scenario_name=sc.name, key=res.key,
+                         precision="float" if single else "double", box_labels=STATE_NAMES)
+        return sc, res, paths
+
+    sc, res, paths = _run(as_json, work)
+    doc = {"scenario": sc.name, "key": res.key, "regions": int(res.partition.n_regions),
+           "precision": "float" if single else "double", "files": [str(p) for p in paths]}
+    if as_json:
+        _emit_json(doc)
+        return
+    o = _out()
+    o.print(f"{sc.name}: {doc['regions']} regions, {doc['precision']}, key {res.key}",
+            markup=False, highlight=False)
+    for p in paths:
+        o.print(f"  wrote {p}", markup=False, highlight=False)
+    o.print(f"  test: cc -std=c99 -O2 -o law {paths[1]} {paths[2]} -lm && ./law < states.txt",
+            markup=False, highlight=False)
+
+
+@app.command("sweep")
+def sweep_cmd(
+    scenario: ScenarioArg = None,
+    grid: Annotated[str | None, typer.Option(
+        "--grid", help='One or two axes name:lo:hi:count, e.g. '
+                       '"cart:-0.4:0.4:21,theta1_deg:-20:20:21".')] = None,
+    samples: Annotated[int | None, typer.Option(
+        "--samples", help="Random initial states in the partition's box.")] = None,
+    controllers: Annotated[str, typer.Option(
+        "--controllers", help="Comma-separated: lqr, empc, mpc (a QP per step).")] = "lqr,empc",
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the sampling.")] = 0,
+    param_spread: Annotated[float | None, typer.Option(
+        "--param-spread", help="Also vary masses and lengths by up to ±PCT % (8 draws).")]
+    = None,
+    cache_dir: CacheDirOpt = None,
+    as_json: JsonOpt = False,
+):
+    """Simulate many initial states (and plant variations) at once; region of attraction."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from dipctl.scenario import load_scenario
+    from dipctl.sweep import SWEEP_CONTROLLERS, parse_grid
+    from dipctl.sweep import sweep as run_sweep
+
+    def work():
+        if (grid is None) == (samples is None):
+            raise InputError("give exactly one of --grid and --samples")
+        if samples is not None and samples < 1:
+            raise InputError(f"--samples: must be >= 1, got {samples}")
+        if param_spread is not None and not 0 <= param_spread < 100:
+            raise InputError(f"--param-spread: must be in [0, 100), got {param_spread:g}")
+        names = tuple(c.strip() for c in controllers.split(",") if c.strip())
+        bad = [c for c in names if c not in SWEEP_CONTROLLERS]
+        if bad or not names:
+            raise InputError(f"--controllers: unknown {', '.join(bad) or '(none)'} "
+                             f"(expected {', '.join(SWEEP_CONTROLLERS)})")
+        if grid is not None:
+            try:
+                parse_grid(grid)
+            except ValueError as exc:
+                raise InputError(f"--grid: {exc}") from None
+        sc = load_scenario(scenario)
+        if "empc" in names:
+            _build(scenario, cache_dir, False, as_json)  # build bar; the sweep then loads it
+        with Progress(TextColumn("sweep"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                      TimeRemainingColumn(), console=_err(), disable=as_json) as bar:
+            task = bar.add_task("sweep", total=1)
+
+            def progress(done, total):
+                bar.update(task, total=total, completed=done)
+
+            res = run_sweep(sc, names, grid=grid, samples=samples, seed=seed,
+                            param_spread=param_spread, cache_dir=cache_dir, progress=progress)
+        return sc, res
+
+    sc, res = _run(as_json, work)
+    doc = res.to_dict()
+    if as_json:
+        _emit_json(doc)
+        return
+    summary = doc["controllers"]
+    table = Table(title=f"{sc.name}: {doc['trajectories_per_controller']} trajectories of "
+                        f"{res.duration:g} s")
+    table.add_column("")
+    for name in res.controllers:
+        table.add_column(name, justify="right")
+
+    def peak(row, key):
+        v = row[key]
+        return "—" if v is None else f"{v['median']:.3g} / {v['p95']:.3g} / {v['max']:.3g}"
+
+    rows = [("stabilised", lambda r: f"{r['stabilized']} ({r['share_stabilized']:.1%})"),
+            ("|cart| ≤ limit held", lambda r: f"{r['cart_limit_held_share']:.1%}"),
+            ("cart peak m (median / p95 / max)", lambda r: peak(r, "cart_peak_m")),
+            ("θ1 peak deg", lambda r: peak(r, "theta1_peak_deg")),
+            ("θ2 peak deg", lambda r: peak(r, "theta2_peak_deg")),
+            ("peak |u| N", lambda r: peak(r, "u_peak")),
+            ("steps outside the partition", lambda r: str(r["outside_partition_steps"])),
+            ("wall time s", lambda r: f"{r['seconds']:.2f}")]
+    for label, fn in rows:
+        table.add_row(label, *(fn(summary[n]) for n in res.controllers))
+    _out().print(table)
+    _out().print("peaks over the stabilised trajectories; --json for the region-of-attraction "
+                 "map", style="dim")
+
+
 cache_app = typer.Typer(help="Show and manage the region cache.", no_args_is_help=True,
                         context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(cache_app, name="cache")

@@ -7,6 +7,7 @@ the numbers that define the mpQP (:func:`dipctl.cache.cache_key`).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import numpy as np
 
 from dipctl import cache
 from dipctl.design import MPCProblem, mpc_problem
+from dipctl.fastlaw import FastLaw
 from dipctl.mpqp import ENGINE_VERSION, Partition, solve_mpqp
 
 FALLBACKS = ("lqr", "mpc", "nearest", "soft")
@@ -113,10 +115,17 @@ class ExplicitLaw:
         """Region index of each state; -1 outside the partition (lowest index on shared facets)."""
         return self.partition.locate(x)
 
+    @functools.cached_property
+    def fast(self) -> FastLaw:
+        """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; one per thread)."""
+        return FastLaw.from_partition(self.partition)
+
     def evaluate(self, x):
         """u0: shape (1,) for a state (6,), (n, 1) for (n, 6); NaN rows outside the partition."""
-        z = self.partition.evaluate(x)
-        return z[..., :1]
+        x = np.asarray(x, float)
+        if x.ndim == 1:
+            return np.array((self.fast.u0(np.ascontiguousarray(x)),))
+        return self.fast.u0_batch(x)[:, None]
 
 
 def explicit_law(scenario, cache_dir=None, **kwargs) -> ExplicitLaw:
@@ -168,13 +177,17 @@ class ExplicitMPC:
         return -(self.law.problem.lqr.K @ x)
 
     def evaluate(self, x):
+        if type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64:
+            # The closed loop's path: one state, no conversions (a few µs in all).
+            u = self.law.fast.u0(x if x.flags.c_contiguous else np.ascontiguousarray(x))
+            if u == u:  # not NaN: inside the partition
+                return np.array((u,))
+            self.outside_partition_steps += 1
+            return self._fallback(x)
         x = np.asarray(x, float)
-        u = self.law.evaluate(x)
         if x.ndim == 1:
-            if np.isnan(u[0]):
-                self.outside_partition_steps += 1
-                u = self._fallback(x)
-            return u
+            return self.evaluate(np.ascontiguousarray(x))
+        u = self.law.evaluate(x)
         bad = np.isnan(u[:, 0])
         if bad.any():
             self.outside_partition_steps += int(bad.sum())
