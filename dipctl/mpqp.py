@@ -898,11 +898,26 @@ def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, st
             allowed = possible & ~mask & reach
             for i in act:
                 allowed &= compat[i]
-            for j in _bits(allowed):
-                sup = mask | (1 << j)
-                if sup not in visited:
-                    visited[sup] = _QUEUED
-                    queue.append(sup)
+            js = _bits(allowed)
+            if len(act) == nz and js:
+                # Every superset fails LICQ (M_j = Σ α_k M_k over A): go straight to the swaps
+                # A ∪ {j} minus {k}. Across the facet slack_j = 0 the neighbour is such a swap
+                # with α_k > 0 (the ratio test of the multiplier segment); if α ≤ 0 the facet
+                # bounds the feasible set. So only those swaps are queued.
+                alpha = Lk @ nrm.MM[np.asarray(act)][:, js]  # Lk holds K⁻¹ here
+                for col, j in enumerate(js):
+                    sup = mask | (1 << j)
+                    for k in np.flatnonzero(alpha[:, col] > 1e-12):
+                        swap = sup & ~(1 << act[k])
+                        if swap not in visited:
+                            visited[swap] = _QUEUED
+                            queue.append(swap)
+            else:
+                for j in js:
+                    sup = mask | (1 << j)
+                    if sup not in visited:
+                        visited[sup] = _QUEUED
+                        queue.append(sup)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1336,7 +1351,7 @@ def _known_redundant(nrm, act, ids, Kinv, state):
 
     Returns a bool array over the rows (True: redundant).
     """
-    m = nrm.M.shape[0]
+    m, nm = nrm.M.shape
     visited = state["visited"]
     possible, compat = state["possible"], state["compat"]
     mask = 0
@@ -1360,7 +1375,7 @@ def _known_redundant(nrm, act, ids, Kinv, state):
         st = visited.get(sup)
         if st == _EMPTY:
             drop[p] = True
-        elif st == _LICQ and len(act):
+        elif (st == _LICQ or (st is None and len(act) == nm)) and len(act):
             alpha = Kinv @ nrm.MM[act_a, j]
             pos = np.flatnonzero(alpha > 1e-12)
             if len(pos) and all(visited.get(sup & ~(1 << int(act_a[k]))) == _EMPTY for k in pos):
