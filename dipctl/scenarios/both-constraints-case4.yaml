@@ -73,9 +73,13 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
       set:
         cart: 0.1            # m (the caption of Fig. 7 says 0.01 m; its text says 0.1 m)
 
-controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
+# The explicit law of this problem (306 constraint rows) does not build within the time limit yet
+# (docs/constraints.md: the 304-row variant was stopped at 179,378 regions after 1,500 s), so the
+# explicit MPC is left out; the online MPC solves the same QP. Add empc once the engine builds it.
+controllers: [lqr, mpc]
 
-# Checked by `dipctl compare`: the law stays within the input bound and equals the online QP.
+# Checked by `dipctl compare`. With the study's hold tail the hard QP loses feasibility along
+# these trajectories (the study's own finding); they fail honestly where it does.
 expectations:
-  - empc.u_peak <= 12
-  - verify.max_du <= 1e-6
+  - mpc.unsolved_steps == 0       # the hard QP stayed feasible along the closed loop
+  - mpc.cart_limit_held == true   # and the cart stayed on the track
