@@ -58,7 +58,8 @@ regions:                     # explicit partition (the study reports 19 regions)
     cart_velocity: 2         # m/s
     theta1_rate: 5           # rad/s
     theta2_rate: 5           # rad/s
-  tolerance: 1.0e-6          # drop thinner regions (Chebyshev radius, box scaled to [-1, 1])
+  tolerance: 1.0e-9          # keep regions thicker than this (Chebyshev radius, box scaled to
+                             # [-1, 1]); 1e-9 gives the study's 19 regions, 1e-6 gives 17
   max_regions: 100000        # stop the build beyond this many regions
   time_limit: 600            # s
   outside: lqr               # outside the partition: saturated LQR
