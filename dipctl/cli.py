@@ -310,7 +310,7 @@ def _build(scenario_arg, cache_dir, force, as_json, max_regions=None, time_limit
             res = build_partition(sc, cache_dir, force=force, progress=bar, on_wait=bar.waiting,
                                   max_regions=max_regions, time_limit=time_limit)
         except BuildLimitError as exc:
-            raise RuntimeError(f"build stopped: {exc}") from None
+            raise RuntimeError(str(exc)) from None  # already says "mpQP build stopped: ..."
     return sc, res
 
 
