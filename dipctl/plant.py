@@ -18,6 +18,7 @@ The links are uniform rods: centre of mass at ``L/2`` and inertia ``m L^2 / 12``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -393,10 +394,58 @@ def rk4_step(
     x = np.array(x, dtype=float)
     force = _force_column(u, x.shape[:-1])
     h = dt / substeps
+    if x.shape == (6,):
+        # One state (the closed loop's case): plain floats, about 10x faster than the arrays.
+        return np.array(_rk4_scalar(tuple(x.tolist()), float(force), h, substeps,
+                                    _scalar_constants(p)))
     for _ in range(substeps):
         k1 = dynamics(x, force, p)
         k2 = dynamics(x + 0.5 * h * k1, force, p)
         k3 = dynamics(x + 0.5 * h * k2, force, p)
         k4 = dynamics(x + h * k3, force, p)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def _scalar_constants(p: PlantParameters) -> tuple:
+    return (*_alphas(p), p.cart_friction, p.link1_damping, p.link2_damping,
+            p.damping == "relative")
+
+
+def _rhs_scalar(x, force, k):
+    """:func:`dynamics` for one state as plain floats (same formulas, term by term)."""
+    a1, a2, a3, a4, a5, a6, a7, a8, v1, v2, v3, relative = k
+    _, th1, th2, v, w1, w2 = x
+    s1, c1 = math.sin(th1), math.cos(th1)
+    s2, c2 = math.sin(th2), math.cos(th2)
+    s12, c12 = math.sin(th1 - th2), math.cos(th1 - th2)
+    if relative:
+        q1_damp = -v2 * w1 + v3 * (w2 - w1)
+        q2_damp = -v3 * (w2 - w1)
+    else:
+        q1_damp = -v2 * w1
+        q2_damp = -v3 * w2
+    r0 = force - v1 * v + a2 * s1 * w1**2 + a3 * s2 * w2**2
+    r1 = q1_damp - a5 * s12 * w2**2 + a7 * s1
+    r2 = q2_damp + a5 * s12 * w1**2 + a8 * s2
+    b, c, e = a2 * c1, a3 * c2, a5 * c12
+    k00 = a4 * a6 - e * e
+    k01 = c * e - b * a6
+    k02 = b * e - c * a4
+    k11 = a1 * a6 - c * c
+    k12 = b * c - a1 * e
+    k22 = a1 * a4 - b * b
+    det = a1 * k00 + b * k01 + c * k02
+    return (v, w1, w2, (k00 * r0 + k01 * r1 + k02 * r2) / det,
+            (k01 * r0 + k11 * r1 + k12 * r2) / det, (k02 * r0 + k12 * r1 + k22 * r2) / det)
+
+
+def _rk4_scalar(x, force, h, substeps, k):
+    for _ in range(substeps):
+        k1 = _rhs_scalar(x, force, k)
+        k2 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k1, strict=True)), force, k)
+        k3 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k2, strict=True)), force, k)
+        k4 = _rhs_scalar(tuple(xi + h * d for xi, d in zip(x, k3, strict=True)), force, k)
+        x = tuple(xi + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+                  for xi, d1, d2, d3, d4 in zip(x, k1, k2, k3, k4, strict=True))
     return x
