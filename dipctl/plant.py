@@ -236,38 +236,9 @@ def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters) -> np.nda
     if x.ndim not in (1, 2) or x.shape[-1] != 6:
         raise ValueError(f"x must have shape (6,) or (n, 6), got {x.shape}")
     force = _force_column(u, x.shape[:-1])
-    a1, a2, a3, a4, a5, a6, a7, a8 = _alphas(p)
-    v1, v2, v3 = p.cart_friction, p.link1_damping, p.link2_damping
-    th1, th2 = x[..., 1], x[..., 2]
     v, w1, w2 = x[..., 3], x[..., 4], x[..., 5]
-    s1, c1 = np.sin(th1), np.cos(th1)
-    s2, c2 = np.sin(th2), np.cos(th2)
-    s12, c12 = np.sin(th1 - th2), np.cos(th1 - th2)
-
-    # Generalised damping forces Q = -dR/dqdot of the Rayleigh dissipation function R.
-    if p.damping == "absolute":
-        q1_damp = -v2 * w1
-        q2_damp = -v3 * w2
-    else:
-        q1_damp = -v2 * w1 + v3 * (w2 - w1)
-        q2_damp = -v3 * (w2 - w1)
-    # r = H u + Q - (centrifugal part of D2) qdot - D3.
-    r0 = force - v1 * v + a2 * s1 * w1**2 + a3 * s2 * w2**2
-    r1 = q1_damp - a5 * s12 * w2**2 + a7 * s1
-    r2 = q2_damp + a5 * s12 * w1**2 + a8 * s2
-
-    # D1 = [[a1, b, c], [b, a4, e], [c, e, a6]]: cofactors of the symmetric matrix.
-    b, c, e = a2 * c1, a3 * c2, a5 * c12
-    k00 = a4 * a6 - e * e
-    k01 = c * e - b * a6
-    k02 = b * e - c * a4
-    k11 = a1 * a6 - c * c
-    k12 = b * c - a1 * e
-    k22 = a1 * a4 - b * b
-    det = a1 * k00 + b * k01 + c * k02
-    acc0 = (k00 * r0 + k01 * r1 + k02 * r2) / det
-    acc1 = (k01 * r0 + k11 * r1 + k12 * r2) / det
-    acc2 = (k02 * r0 + k12 * r1 + k22 * r2) / det
+    acc0, acc1, acc2 = _accelerations(x[..., 1], x[..., 2], v, w1, w2, force,
+                                      _scalar_constants(p), np.sin, np.cos)
     return np.stack([v, w1, w2, acc0, acc1, acc2], axis=-1)
 
 
@@ -412,22 +383,29 @@ def _scalar_constants(p: PlantParameters) -> tuple:
             p.damping == "relative")
 
 
-def _rhs_scalar(x, force, k):
-    """:func:`dynamics` for one state as plain floats (same formulas, term by term)."""
+def _accelerations(th1, th2, v, w1, w2, force, k, sin, cos):
+    """qddot = D1^-1 (H u + Q_damping - centrifugal - D3), for arrays or plain floats.
+
+    ``k`` is :func:`_scalar_constants`; ``sin``/``cos`` are numpy's or math's, so the one-state
+    RK4 (plain floats, ~6x faster) and the batched one share every formula. The symmetric 3x3
+    system is solved in closed form (cofactors over the determinant; D1 is positive definite).
+    """
     a1, a2, a3, a4, a5, a6, a7, a8, v1, v2, v3, relative = k
-    _, th1, th2, v, w1, w2 = x
-    s1, c1 = math.sin(th1), math.cos(th1)
-    s2, c2 = math.sin(th2), math.cos(th2)
-    s12, c12 = math.sin(th1 - th2), math.cos(th1 - th2)
+    s1, c1 = sin(th1), cos(th1)
+    s2, c2 = sin(th2), cos(th2)
+    s12, c12 = sin(th1 - th2), cos(th1 - th2)
+    # Generalised damping forces Q = -dR/dqdot of the Rayleigh dissipation function R.
     if relative:
         q1_damp = -v2 * w1 + v3 * (w2 - w1)
         q2_damp = -v3 * (w2 - w1)
     else:
         q1_damp = -v2 * w1
         q2_damp = -v3 * w2
+    # r = H u + Q - (centrifugal part of D2) qdot - D3.
     r0 = force - v1 * v + a2 * s1 * w1**2 + a3 * s2 * w2**2
     r1 = q1_damp - a5 * s12 * w2**2 + a7 * s1
     r2 = q2_damp + a5 * s12 * w1**2 + a8 * s2
+    # D1 = [[a1, b, c], [b, a4, e], [c, e, a6]]: cofactors of the symmetric matrix.
     b, c, e = a2 * c1, a3 * c2, a5 * c12
     k00 = a4 * a6 - e * e
     k01 = c * e - b * a6
@@ -436,8 +414,14 @@ def _rhs_scalar(x, force, k):
     k12 = b * c - a1 * e
     k22 = a1 * a4 - b * b
     det = a1 * k00 + b * k01 + c * k02
-    return (v, w1, w2, (k00 * r0 + k01 * r1 + k02 * r2) / det,
-            (k01 * r0 + k11 * r1 + k12 * r2) / det, (k02 * r0 + k12 * r1 + k22 * r2) / det)
+    return ((k00 * r0 + k01 * r1 + k02 * r2) / det, (k01 * r0 + k11 * r1 + k12 * r2) / det,
+            (k02 * r0 + k12 * r1 + k22 * r2) / det)
+
+
+def _rhs_scalar(x, force, k):
+    """:func:`dynamics` for one state as a tuple of plain floats."""
+    _, th1, th2, v, w1, w2 = x
+    return (v, w1, w2, *_accelerations(th1, th2, v, w1, w2, force, k, math.sin, math.cos))
 
 
 def _rk4_scalar(x, force, h, substeps, k):
