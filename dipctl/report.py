@@ -430,11 +430,13 @@ def study_rows(cases: dict, cache_dir) -> list:
 
         build = build_partition(base, cache_dir)
     part = build.partition
-    n_fine = _regions_at(base, 1e-9, cache_dir)
+    # The other tolerance of the pair 1e-6 / 1e-9, so the row always shows how the count moves.
+    other = 1e-6 if part.tol <= 1e-9 else 1e-9
+    n_other = _regions_at(base, other, cache_dir)
     box = ", ".join(f"{u:g}" for u in part.upper)
     rows.append([
         "critical regions (N = 150, Nu = 3, |u| ≤ 12)", str(STUDY_REGIONS),
-        f"{part.n_regions} at tol {part.tol:g}; {n_fine} at tol 1e-9",
+        f"{part.n_regions} at tol {part.tol:g}; {n_other} at tol {other:g}",
         f"the study gives neither box nor tolerance; ours: |x| ≤ [{box}], "
         f"{part.stats.get('thin', 0)} candidates thinner than {part.tol:g} dropped"])
     # -- case studies
