@@ -73,6 +73,7 @@ __all__ = [
     "StateValues",
 ]
 
+
 DEFAULT_SCENARIO = "paper-case1"
 
 #: The keys that give an angle component in degrees (or deg/s), and the radian key they replace.
@@ -82,6 +83,14 @@ DEGREE_KEYS = {
     "theta1_rate_deg": "theta1_rate",
     "theta2_rate_deg": "theta2_rate",
 }
+
+
+def _degree_conflicts(values) -> list:
+    """Problems for a mapping of state components that gives an angle in rad and in degrees."""
+    return [((deg,), f"give {rad} (rad) or {deg} (degrees), not both")
+            for deg, rad in DEGREE_KEYS.items()
+            if getattr(values, deg) is not None and getattr(values, rad) is not None]
+
 
 #: Half-widths of the default state box of the partition (m, rad, m/s, rad/s), component order.
 DEFAULT_BOX = {
@@ -379,10 +388,7 @@ class StateValues(_Model):
 
     @model_validator(mode="after")
     def _check_values(self):
-        problems = []
-        for deg, rad in DEGREE_KEYS.items():
-            if getattr(self, deg) is not None and getattr(self, rad) is not None:
-                problems.append(((deg,), f"give {rad} (rad) or {deg} (degrees), not both"))
+        problems = _degree_conflicts(self)
         for key in type(self).model_fields:
             value = getattr(self, key)
             if value is None:
@@ -713,10 +719,7 @@ class Box(_Model):
 
     @model_validator(mode="after")
     def _check_box(self):
-        problems = []
-        for deg, rad in DEGREE_KEYS.items():
-            if getattr(self, deg) is not None and getattr(self, rad) is not None:
-                problems.append(((deg,), f"give {rad} (rad) or {deg} (degrees), not both"))
+        problems = _degree_conflicts(self)
         for key in type(self).model_fields:
             interval = getattr(self, key)
             if interval is None:
