@@ -681,6 +681,21 @@ def _bits(x):
     return out
 
 
+def _joint_rows(nrm):
+    """The feasible set in y = (θ̃, v) as ``A y <= b``: every constraint, the parameter-only
+    rows and the scaled box |θ̃| <= 1. Shapes (m + p + 2 n, n + nz) and (m + p + 2 n,)."""
+    nz = nrm.M.shape[1]
+    n = nrm.E.shape[1]
+    p = len(nrm.t)
+    A = np.vstack([
+        np.hstack([-nrm.E, nrm.M]),
+        np.hstack([nrm.T, np.zeros((p, nz))]),
+        np.hstack([np.eye(n), np.zeros((n, nz))]),
+        np.hstack([-np.eye(n), np.zeros((n, nz))]),
+    ])
+    return A, np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
+
+
 def _pair_compatibility(nrm, counter):
     """Which constraints can be active, and which pairs can be active together, in the box.
 
@@ -691,19 +706,9 @@ def _pair_compatibility(nrm, counter):
     Returns (possible: int bit mask, compat: list of int bit masks, pruned pairs count).
     """
     m, nz = nrm.M.shape
-    n = nrm.E.shape[1]
-    p = len(nrm.t)
     # Rows of the LP in y = (θ̃, v, ρ): every constraint, the parameter rows and the box with
     # +ρ·‖row‖ (ρ < 0 relaxes them); the chosen constraints also as ≥ (the "active" band).
-    A = np.vstack(
-        [
-            np.hstack([-nrm.E, nrm.M]),
-            np.hstack([nrm.T, np.zeros((p, nz))]),
-            np.hstack([np.eye(n), np.zeros((n, nz))]),
-            np.hstack([-np.eye(n), np.zeros((n, nz))]),
-        ]
-    )
-    b = np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
+    A, b = _joint_rows(nrm)
     rown = np.linalg.norm(A, axis=1)
     base = np.hstack([A, rown[:, None]])
 
@@ -778,16 +783,7 @@ def _feasible_parameter(nrm, counter):
     """Chebyshev centre of the feasible set in (θ̃, v) space, or None if it is empty."""
     m, nz = nrm.M.shape
     n = nrm.E.shape[1]
-    p = len(nrm.t)
-    A = np.vstack(
-        [
-            np.hstack([-nrm.E, nrm.M]),
-            np.hstack([nrm.T, np.zeros((p, nz))]),
-            np.hstack([np.eye(n), np.zeros((n, nz))]),
-            np.hstack([-np.eye(n), np.zeros((n, nz))]),
-        ]
-    )
-    b = np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
+    A, b = _joint_rows(nrm)
     nr = np.linalg.norm(A, axis=1)
     from scipy.optimize import linprog
 
