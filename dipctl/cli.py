@@ -189,12 +189,6 @@ def _controller_options(name: str, cache_dir, bar) -> dict:
     return {"cache_dir": cache_dir, "progress": bar, "on_wait": bar.waiting}
 
 
-def _write_trajectories(path: Path, results) -> None:
-    from dipctl.io import write_trajectories
-
-    write_trajectories(path, results)
-
-
 @app.command()
 def simulate(
     scenario: ScenarioArg = None,
@@ -220,7 +214,9 @@ def simulate(
         with _BuildProgress(not as_json, "building regions") as bar:
             res = run_sim(sc, controller, **_controller_options(controller, cache_dir, bar))
         if out is not None:
-            _write_trajectories(out, {controller: res})
+            from dipctl.io import write_trajectories
+
+            write_trajectories(out, {controller: res})
         return sc, res
 
     sc, res = _run(as_json, work)

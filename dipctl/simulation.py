@@ -104,8 +104,10 @@ def simulate(scenario, controller="lqr", **kwargs) -> SimulationResult:
     cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)
     metrics = compute_metrics(t, x, u, step_times, window_start=window_start,
                               cart_limits=tuple(cart_limits))
-    for key in ("unsolved", "outside_partition_steps"):
-        if hasattr(ctrl, key):
-            metrics["unsolved_steps" if key == "unsolved" else key] = int(getattr(ctrl, key))
+    # Counters of the online and explicit MPC (QP steps not solved, fallback steps).
+    if hasattr(ctrl, "unsolved"):
+        metrics["unsolved_steps"] = int(ctrl.unsolved)
+    if hasattr(ctrl, "outside_partition_steps"):
+        metrics["outside_partition_steps"] = int(ctrl.outside_partition_steps)
     return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
                             metrics=metrics)
