@@ -49,12 +49,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+# Version of the meaning of the engine's output: part of every key (the engine's own constant).
+from dipctl.mpqp import ENGINE_VERSION
+
 #: Version of the file layout. Bump when the layout changes; older files then fail to load, are
 #: moved aside and rebuilt.
 CACHE_SCHEMA_VERSION = 1
-#: Version of the meaning of the engine's output; part of every key. Keep equal to
-#: ``dipctl.mpqp.ENGINE_VERSION`` (bumping it there must bump it here).
-ENGINE_VERSION = "1"
 #: Written as the root attribute ``format`` so a stray HDF5 file is recognised as "not ours".
 FORMAT_NAME = "dipctl-regions-cache"
 #: Environment variable overriding :func:`default_cache_dir`.

@@ -16,9 +16,7 @@ import numpy as np
 from dipctl import cache
 from dipctl.design import MPCProblem, mpc_problem
 from dipctl.fastlaw import FastLaw
-from dipctl.mpqp import ENGINE_VERSION, Partition, solve_mpqp
-
-FALLBACKS = ("lqr", "mpc", "nearest", "soft")
+from dipctl.mpqp import Partition, solve_mpqp
 
 
 def problem_arrays(problem: MPCProblem) -> dict:
@@ -28,9 +26,11 @@ def problem_arrays(problem: MPCProblem) -> dict:
 
 
 def partition_settings(problem: MPCProblem, tol: float) -> dict:
-    """Everything besides the matrices that changes the partition: box, tolerance, engine."""
-    return {"lower": problem.lower.tolist(), "upper": problem.upper.tolist(), "tol": float(tol),
-            "engine_version": ENGINE_VERSION}
+    """Everything besides the matrices that changes the partition: box and tolerance.
+
+    (:func:`dipctl.cache.cache_key` adds the engine version itself.)
+    """
+    return {"lower": problem.lower.tolist(), "upper": problem.upper.tolist(), "tol": float(tol)}
 
 
 @dataclass(frozen=True)
