@@ -7,27 +7,16 @@ import subprocess
 
 import numpy as np
 import pytest
+from cases import random_partition
 
 from dipctl import __version__
 from dipctl.explicit import build_partition
 from dipctl.export_c import export_c
-from dipctl.mpqp import solve_mpqp
 from dipctl.scenario import load_scenario
 
 CC = shutil.which("cc") or shutil.which("gcc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc or gcc) on PATH")
 
-
-def random_partition(seed, nz=4, ntheta=3, m=14):
-    """A small random strictly convex mpQP (feasible at θ = 0; 100-200 regions) solved."""
-    rng = np.random.default_rng(seed)
-    R = rng.standard_normal((nz, nz))
-    H = R @ R.T + nz * np.eye(nz)
-    F = rng.standard_normal((nz, ntheta))
-    G = rng.standard_normal((m, nz))
-    W = rng.uniform(0.2, 1.0, m)
-    S = rng.standard_normal((m, ntheta))
-    return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
 
 
 def states(p, n, seed=1, widen=1.1):

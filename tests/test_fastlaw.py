@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cases import random_partition
 
 from dipctl.explicit import build_partition
 from dipctl.fastlaw import FastLaw
-from dipctl.mpqp import solve_mpqp
 from dipctl.scenario import load_scenario
 
 
@@ -16,17 +16,6 @@ def study_partition(tmp_path_factory):
     sc = load_scenario("paper-case1")
     return build_partition(sc, cache_dir=tmp_path_factory.mktemp("cache")).partition
 
-
-def random_partition(seed, nz=4, ntheta=3, m=14):
-    """A small random strictly convex mpQP (feasible at θ = 0) and its partition."""
-    rng = np.random.default_rng(seed)
-    R = rng.standard_normal((nz, nz))
-    H = R @ R.T + nz * np.eye(nz)
-    F = rng.standard_normal((nz, ntheta))
-    G = rng.standard_normal((m, nz))
-    W = rng.uniform(0.2, 1.0, m)
-    S = rng.standard_normal((m, ntheta))
-    return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
 
 
 def states(p, n, seed=1, widen=1.1):
