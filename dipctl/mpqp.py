@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import daqp
 import numpy as np
@@ -108,11 +108,8 @@ _REDUNDANCY_SLOP = 1e-6
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
-#: Use the exploration's empty verdicts to drop rows without an LP (see _known_redundant).
-#: Off: an "empty" verdict from daqp on a thin slab is not certain enough to drop a facet on.
-_USE_EXPLORATION_CERTIFICATES = True
-#: Candidate status in the visited map (exploration) -- used again by the clean-up.
-_QUEUED, _EMPTY, _NONEMPTY, _LICQ = -1, 0, 1, 2
+#: Candidate status in the visited map (see _evaluate).
+_EMPTY, _THIN, _KEPT, _LICQ, _LEX = 0, 1, 2, 3, 4
 #: Version of the engine (part of the cache key the lead computes).
 ENGINE_VERSION = "1"
 
@@ -696,46 +693,50 @@ def _joint_rows(nrm):
     return A, np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
 
 
-def _pair_compatibility(nrm, counter):
-    """Which constraints can be active, and which pairs can be active together, in the box.
+def _possible_rows(nrm, counter):
+    """Which constraints can be active anywhere in the box: one LP in (θ̃, v) per row.
 
-    One small LP in (θ̃, v) per constraint and per pair of possible constraints: the least
-    uniform relaxation of ``M v - E θ̃ ≤ d`` (with the chosen rows active), the parameter rows
-    and the box that makes them feasible; a pair is pruned when that exceeds ``_TOUCH``.
+    The LP is the least uniform relaxation of ``M v - E θ̃ ≤ d`` (with row i also ≥, i.e.
+    active), the parameter rows and the box that makes them feasible; row i can be active when
+    that is at most ``_TOUCH``. A row that can never be active is slack at every feasible
+    (θ̃, v) of the box (the feasible set is convex and row i is never tight on it), so it is
+    redundant for every parameter and is removed before the exploration.
 
-    Returns (possible: int bit mask, compat: list of int bit masks, pruned pairs count).
+    Returns a bool array, shape (m,), or None when no (θ̃, v) in the box is feasible at all (then
+    the argument above does not hold, and the partition is empty).
     """
-    m, nz = nrm.M.shape
-    # Rows of the LP in y = (θ̃, v, ρ): every constraint, the parameter rows and the box with
-    # +ρ·‖row‖ (ρ < 0 relaxes them); the chosen constraints also as ≥ (the "active" band).
+    m = nrm.M.shape[0]
     A, b = _joint_rows(nrm)
     rown = np.linalg.norm(A, axis=1)
     base = np.hstack([A, rown[:, None]])
-
-    def feasible(ids):
-        band = np.hstack([-A[ids], rown[ids, None]])
-        rho = _max_last(np.vstack([base, band]), np.concatenate([b, -b[ids]]), counter)[-1]
-        return rho >= -_TOUCH  # relaxed by _TOUCH: never prunes a real pair
-
-    can = [feasible([i]) for i in range(m)]
-    possible = 0
+    if _max_last(base, b, counter)[-1] < -_TOUCH:
+        return None
+    out = np.zeros(m, dtype=bool)
     for i in range(m):
-        if can[i]:
-            possible |= 1 << i
-    compat = [0] * m
-    pruned = 0
-    for i in range(m):
-        if not can[i]:
-            continue
-        for j in range(i + 1, m):
-            if not can[j]:
-                continue
-            if feasible([i, j]):
-                compat[i] |= 1 << j
-                compat[j] |= 1 << i
-            else:
-                pruned += 1
-    return possible, compat, pruned
+        band = np.hstack([-A[i : i + 1], rown[i : i + 1, None]])
+        rho = _max_last(np.vstack([base, band]), np.concatenate([b, [-b[i]]]), counter)[-1]
+        out[i] = rho >= -_TOUCH  # relaxed: never drops a row that can be active
+    return out
+
+
+def _restrict(nrm, keep):
+    """The normalised problem with only the rows ``keep`` (bool, shape (m,)); original rows
+    that map to a dropped row map to none (they are never active)."""
+    new_index = np.full(len(keep) + 1, -1, dtype=np.int64)
+    new_index[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
+    twin = np.where(nrm.twin >= 0, new_index[nrm.twin], -1)
+    M, d, E = nrm.M[keep], nrm.d[keep], nrm.E[keep]
+    return replace(
+        nrm,
+        M=M,
+        MM=M @ M.T,
+        d=d,
+        E=E,
+        rows=nrm.rows[keep],
+        twin=twin,
+        LinvT_Mt=nrm.LinvT_Mt[:, keep],
+        ED=nrm.ED[keep],
+    )
 
 
 def _initial_active_set(nrm, counter, theta_s=None):
@@ -807,113 +808,152 @@ def _feasible_parameter(nrm, counter):
     return th
 
 
-def _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state):
-    """Graph search over active sets; fills ``state``.
+def _evaluate(nrm, mask, tol, counter, state):
+    """Status of the active set ``mask`` (computed once, then looked up in ``state["visited"]``).
 
-    ``state["visited"]`` maps each candidate's bit mask to its status (_EMPTY: no parameter
-    satisfies its region's inequalities, even relaxed by _TOUCH; _NONEMPTY: kept, thin or
-    lexicographically rejected; _LICQ: LICQ fails), ``state["kept"]`` lists the kept regions.
+    _LICQ: more rows than variables, or LICQ fails; _EMPTY: no parameter satisfies its region's
+    inequalities, even relaxed by _TOUCH; _LEX: rejected by the lexicographic rule (another
+    active set describes the same region); _THIN: non-empty but thinner than tol (dropped);
+    _KEPT: kept, and queued in ``state["pending"]`` for clean-up and the facet walk.
+    """
+    visited = state["visited"]
+    st = visited.get(mask)
+    if st is not None:
+        return st
+    state["candidates"] += 1
+    act = _bits(mask)
+    nz = nrm.M.shape[1]
+    Kinv = None
+    if len(act) > nz or (act and (Kinv := _licq_factor(nrm, act)) is None):
+        state["licq_failures"] += 1
+        visited[mask] = _LICQ
+        return _LICQ
+    R, r, status, ids = _region_rows(nrm, act, Kinv, with_ids=True)
+    if status == "empty":
+        st = _EMPTY
+    elif status == "lex":
+        st = _LEX
+        state["lex"] += 1
+    else:
+        n = nrm.E.shape[1]
+        x, rad = _region_radius(R, r, n, counter)
+        if tol - _LP_FUZZ <= rad < tol:
+            x, rad = _refine_radius(R, r, n, counter, x, rad)
+        if rad >= tol:
+            st = _KEPT
+            state["pending"].append((mask, act, Kinv, R, r, ids))
+        elif rad >= -_TOUCH:
+            st = _THIN
+            state["thin"] += 1
+        else:
+            st = _EMPTY
+    visited[mask] = st
+    return st
+
+
+def _neighbours(nrm, act, mask, code, Kinv):
+    """Active sets of the region across the facet ``code`` of region ``act``.
+
+    ``code`` is a row origin from :func:`_region_rows`: i < m for the facet λ_i = 0, whose
+    neighbour is A minus {i}; m + j for the facet slack_j = 0, whose neighbour is A ∪ {j} when
+    that satisfies LICQ, and otherwise (M_j = Σ α_k M_k over A) a swap (A ∪ {j}) minus {k} with
+    α_k > 0, the ratio test of the multiplier segment. No such k: the facet bounds the feasible
+    set (for α ≤ 0 the constraints of A ∪ {j} are inconsistent beyond it), and [] is returned.
+    These are the neighbours of the non-degenerate case; the facet walk falls back to a QP
+    beyond the facet when none of them is kept.
     """
     m, nz = nrm.M.shape
+    if code < m:
+        return [mask & ~(1 << code)]
+    j = code - m
+    sup = mask | (1 << j)
+    if not act or (len(act) < nz and _licq_factor(nrm, act + [j]) is not None):
+        return [sup]
+    alpha = Kinv @ nrm.MM[np.asarray(act), j]
+    return [sup & ~(1 << act[k]) for k in np.flatnonzero(alpha > 1e-12)]
+
+
+def _step_across(nrm, Rm, rm, p, tol, counter, state):
+    """Find the region beyond facet ``p`` of {Rm θ̃ ≤ rm} by QPs at points just outside it.
+
+    The facet's Chebyshev centre (an LP in the facet's hyperplane) is stepped outwards along
+    the facet normal by δ = min(tol, ρ_f/2), then 4·tol and 32·tol, until the QP's active set
+    is a kept region: stepping over neighbours thinner than tol, which are not kept. An
+    infeasible QP ends the walk (the facet bounds the feasible set).
+    """
+    n = Rm.shape[1]
+    k = len(rm)
+    Ar = np.hstack([Rm, np.ones((k, 1))])
+    Ar[p, -1] = 0.0
+    low = np.full(k, -_INF)
+    low[p] = rm[p]  # equality: the ball's centre on the facet
+    f = np.zeros(n + 1)
+    f[-1] = -1.0
+    counter.lps += 1
+    y, _, flag, _ = daqp.solve(
+        _ZEROS2[n + 1], f, Ar, rm, low, np.zeros(k, dtype=np.int32),
+        eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL,
+    )
+    if flag != 1 or y[n] <= 1e-9:
+        return  # the row meets the region in a lower-dimensional face only
+    state["steps"] += 1
+    centre, rho_f = y[:n], y[n]
+    for delta in sorted({min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol}):
+        th = np.clip(centre + delta * Rm[p], -1.0, 1.0)
+        if len(nrm.t) and np.any(nrm.T @ th > nrm.t):
+            return  # a parameter-only constraint fails: infeasible beyond
+        act = _qp_active_set(nrm, th, counter)
+        if act is None:
+            return
+        mask = 0
+        for i in act:
+            mask |= 1 << i
+        if _evaluate(nrm, mask, tol, counter, state) == _KEPT:
+            return
+
+
+def _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, seeds, state, fin):
+    """Walk the partition by adjacency from the ``seeds`` (lists of active rows).
+
+    Every kept region is cleaned up at once (:func:`_minimal_rows`: its facets), and across each
+    facet its neighbour is looked up (:func:`_neighbours`, then :func:`_step_across`), so the
+    work follows the number of regions and their facets, not the number of active-set
+    combinations, and thin candidates are never explored from.
+    """
+    max_regions, time_limit, progress = limits
     n = nrm.E.shape[1]
-    visited = state["visited"]
-    kept = state["kept"]
-    possible, compat = state["possible"], state["compat"]
-    queue = deque()
+    pending = state["pending"]
     for s in seeds:
         mask = 0
         for i in s:
             mask |= 1 << i
-        if mask not in visited:
-            visited[mask] = _QUEUED
-            queue.append(mask)
-    last_report = time.perf_counter()
-    while queue:
+        _evaluate(nrm, mask, tol, counter, state)
+    last = time.perf_counter()
+    while pending:
         now = time.perf_counter()
-        if progress is not None and now - last_report >= 0.2:
-            progress(len(kept), len(queue), now - t0)
-            last_report = now
+        if progress is not None and now - last >= 0.2:
+            progress(len(fin.r), len(pending), now - t0)
+            last = now
         if time_limit is not None and now - t0 > time_limit:
             raise BuildLimitError(
-                f"mpQP build stopped at the time limit of {time_limit:g} s with {len(kept)} "
-                f"regions found and {len(queue)} candidates still queued"
+                f"mpQP build stopped at the time limit of {time_limit:g} s with "
+                f"{len(fin.r)} regions found and {len(pending)} still to explore"
             )
-        mask = queue.popleft()
-        state["candidates"] += 1
-        act = _bits(mask)
-        explore_down = False  # supersets
-        explore_up = False  # subsets
-        visited[mask] = _EMPTY
-        if len(act) > nz:
-            state["licq_failures"] += 1
-            visited[mask] = _LICQ
-            explore_up = True
-        else:
-            Lk = _licq_factor(nrm, act) if act else np.zeros((0, 0))
-            if Lk is None:
-                state["licq_failures"] += 1
-                visited[mask] = _LICQ
-                explore_up = True
-            else:
-                R, r, status, ids = _region_rows(nrm, act, Lk, with_ids=True)
-                if status == "lex":
-                    state["lex"] += 1
-                    explore_up = explore_down = True
-                elif status == "ok":
-                    x, rad = _region_radius(R, r, n, counter)
-                    if tol - _LP_FUZZ <= rad < tol:
-                        x, rad = _refine_radius(R, r, n, counter, x, rad)
-                    thick = rad >= tol
-                    touch = rad >= -_TOUCH
-                    if thick:
-                        kept.append((mask, act, x))
-                        if max_regions is not None and len(kept) > max_regions:
-                            raise BuildLimitError(
-                                f"mpQP build stopped: more than max_regions={max_regions} "
-                                f"regions ({len(kept)} found, {len(queue)} candidates queued)"
-                            )
-                        explore_up = explore_down = True
-                    elif touch:
-                        state["thin"] += 1
-                        explore_up = explore_down = True
-        if explore_down:
-            visited[mask] = _NONEMPTY
-            # A constraint whose slack is positive on the whole box is never tight in this
-            # region, so no neighbour through one of its faces contains it: do not add it.
-            never = (r - np.abs(R).sum(axis=1) >= 0) & (ids >= m)
-            reach = -1  # all bits
-            for j in (ids[never] - m).tolist():
-                reach &= ~(1 << j)
-        if explore_up:
-            for i in act:
-                sub = mask & ~(1 << i)
-                if sub not in visited:
-                    visited[sub] = _QUEUED
-                    queue.append(sub)
-        if explore_down and len(act) <= nz:
-            allowed = possible & ~mask & reach
-            for i in act:
-                allowed &= compat[i]
-            js = _bits(allowed)
-            if len(act) == nz and js:
-                # Every superset fails LICQ (M_j = Σ α_k M_k over A): go straight to the swaps
-                # A ∪ {j} minus {k}. Across the facet slack_j = 0 the neighbour is such a swap
-                # with α_k > 0 (the ratio test of the multiplier segment); if α ≤ 0 the facet
-                # bounds the feasible set. So only those swaps are queued.
-                alpha = Lk @ nrm.MM[np.asarray(act)][:, js]  # Lk holds K⁻¹ here
-                for col, j in enumerate(js):
-                    sup = mask | (1 << j)
-                    for k in np.flatnonzero(alpha[:, col] > 1e-12):
-                        swap = sup & ~(1 << act[k])
-                        if swap not in visited:
-                            visited[swap] = _QUEUED
-                            queue.append(swap)
-            else:
-                for j in js:
-                    sup = mask | (1 << j)
-                    if sup not in visited:
-                        visited[sup] = _QUEUED
-                        queue.append(sup)
+        if max_regions is not None and len(fin.r) >= max_regions:
+            raise BuildLimitError(
+                f"mpQP build stopped: more than max_regions={max_regions} regions "
+                f"({len(fin.r)} found, {len(pending)} still to explore)"
+            )
+        mask, act, Kinv, R, r, ids = pending.popleft()
+        Rm, rm, idm, cc, rad, bbox = _minimal_rows(R, r, ids, n, counter, state["rng"])
+        fin.add(Rm, rm, act, bbox, cc, rad, _affine_law(H, F, G, W, S, c, nrm.rows[act]))
+        for p in np.flatnonzero(idm >= 0):
+            cands = _neighbours(nrm, act, mask, int(idm[p]), Kinv)
+            if not cands:
+                continue
+            if any(_evaluate(nrm, cm, tol, counter, state) == _KEPT for cm in cands):
+                continue
+            _step_across(nrm, Rm, rm, p, tol, counter, state)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1065,37 +1105,33 @@ def _solve(
     n = lower.shape[0]
     counter = _Counter()
     nrm = _normalise(H, F, G, W, S, c, lower, upper)
-    m = nrm.M.shape[0]
     state = {
         "visited": {},
-        "kept": [],
+        "pending": deque(),
+        "rng": np.random.default_rng(12345),
         "candidates": 0,
         "licq_failures": 0,
         "thin": 0,
+        "steps": 0,
         "repairs": 0,
         "lex": 0,
         "unresolved": 0,
-        "rows_known_redundant": 0,
     }
-    stats_extra = {}
-    if nrm.infeasible:
-        seeds = []
-        pruned = 0
-    else:
-        t_pair = time.perf_counter()
-        possible, compat, pruned = _pair_compatibility(nrm, counter)
-        stats_extra["pair_seconds"] = time.perf_counter() - t_pair
-        state["possible"], state["compat"] = possible, compat
-        act0, _ = _initial_active_set(nrm, counter)
-        seeds = [] if act0 is None else [act0]
-    t_explore = time.perf_counter()
+    stats_extra = {"constraints": int(nrm.M.shape[0])}
     fin = _Finalised(n)
-    t_fin = 0.0
+    limits = (max_regions, time_limit, progress)
+    seeds = []
+    if not nrm.infeasible:
+        t_rows = time.perf_counter()
+        keep = _possible_rows(nrm, counter)
+        stats_extra["rows_seconds"] = time.perf_counter() - t_rows
+        if keep is not None:
+            nrm = _restrict(nrm, keep)
+            act0, _ = _initial_active_set(nrm, counter)
+            seeds = [] if act0 is None else [act0]
+    t_explore = time.perf_counter()
     if seeds:
-        _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, seeds, state)
-        t1 = time.perf_counter()
-        _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0)
-        t_fin += time.perf_counter() - t1
+        _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, seeds, state, fin)
         # Repair check: random parameters that no kept region contains get a QP solve.
         rng = np.random.default_rng(seed)
         samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
@@ -1113,29 +1149,24 @@ def _solve(
                 if mask not in state["visited"]:
                     new_seeds.append(act)
                 else:
-                    state["unresolved"] += 1
+                    state["unresolved"] += 1  # in a thin region (or on a dropped face)
             if not new_seeds:
                 break
             state["repairs"] += len(new_seeds)
-            _explore(nrm, tol, counter, max_regions, time_limit, progress, t0, new_seeds, state)
-            t1 = time.perf_counter()
-            _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0)
-            t_fin += time.perf_counter() - t1
-    stats_extra["explore_seconds"] = time.perf_counter() - t_explore - t_fin
-    stats_extra["finalise_seconds"] = t_fin
+            _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, new_seeds, state, fin)
+    stats_extra["explore_seconds"] = time.perf_counter() - t_explore
     part = fin.partition(nrm, H, F, G, W, S, c, lower, upper, tol)
     stats = {
         "lps": counter.lps,
         "qps": counter.qps,
         "candidates": state["candidates"],
-        "pruned_pairs": pruned,
+        "constraints_used": int(nrm.M.shape[0]),
         "licq_failures": state["licq_failures"],
         "thin": state["thin"],
+        "facet_steps": state["steps"],
         "lex_rejected": state["lex"],
         "repairs": state["repairs"],
         "unresolved": state["unresolved"],
-        "rows_known_redundant": state["rows_known_redundant"],
-        "constraints_used": m,
         **stats_extra,
         "build_seconds": time.perf_counter() - t0,
     }
@@ -1164,7 +1195,7 @@ def _lp_min(R, r, f, n, counter):
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
 
 
-def _minimal_rows(R, r, n, counter, rng):
+def _minimal_rows(R, r, ids, n, counter, rng):
     """Non-redundant rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows), Chebyshev ball and box.
 
     1. Rows that hold on the whole box (r - ‖R‖₁ ≥ 0) are dropped (vectorised).
@@ -1176,12 +1207,16 @@ def _minimal_rows(R, r, n, counter, rng):
        tests too (dropping a redundant row does not change the polytope).
     5. The bounding box of the result (2·nθ small LPs).
 
-    Returns (R_min, r_min, centre (n,), radius, bbox (2, n)), all in scaled units.
+    ``ids`` (shape (len(r),)) are the rows' origins (see :func:`_region_rows`); the box's rows
+    get -2.
+
+    Returns (R_min, r_min, ids_min, centre (n,), radius, bbox (2, n)), all in scaled units.
     """
     need = r - np.abs(R).sum(axis=1) < 0
     eye = np.eye(n)
     Rn = np.vstack([R[need], eye, -eye])
     rn = np.concatenate([r[need], np.ones(2 * n)])
+    idn = np.concatenate([ids[need], np.full(2 * n, -2, dtype=np.int64)])
     k = len(rn)
     cc, rad = _chebyshev(Rn, rn, n, counter)
     U = rng.standard_normal((n, 64 * n))
@@ -1214,7 +1249,7 @@ def _minimal_rows(R, r, n, counter, rng):
         cc2, rad2 = _chebyshev_highs(Rm, rm, n, box=False)
         if cc2 is not None and rad2 > rad:
             cc, rad = cc2, rad2
-    return Rm, rm, cc, rad, _bbox(Rm, rm, n, counter)
+    return Rm, rm, idn[alive], cc, rad, _bbox(Rm, rm, n, counter)
 
 
 def _bbox(R, r, n, counter):
@@ -1280,9 +1315,16 @@ class _Finalised:
 
     def __init__(self, n):
         self.n = n
-        self.done = 0  # number of state["kept"] entries processed
         self.R, self.r, self.acts, self.bbox, self.cheb = [], [], [], [], []
         self.laws = []
+
+    def add(self, R, r, act, bbox, centre, radius, law):
+        self.R.append(R)
+        self.r.append(r)
+        self.acts.append(act)
+        self.bbox.append(bbox)
+        self.cheb.append((centre, radius))
+        self.laws.append(law)
 
     def stacked(self):
         offs = np.zeros(len(self.r) + 1, dtype=np.int64)
@@ -1333,84 +1375,3 @@ class _Finalised:
             S=S,
             c=c,
         )
-
-
-def _known_redundant(nrm, act, ids, Kinv, state):
-    """Rows of a kept region that the exploration has already shown to be redundant.
-
-    A facet of region A is contained in the region of a neighbouring active set, with the same
-    v and multipliers: on the facet λ_i = 0 the set A minus {i}; on the facet slack_j = 0 the set
-    A ∪ {j} or, when that fails LICQ (M_j = Σ α_k M_k over A), a swap (A ∪ {j}) minus {k} for some
-    k with α_k > 0 (the ratio test of the multiplier segment). So a row is redundant when
-    those neighbours were all found empty (with the _TOUCH relaxation), or when j cannot be
-    active together with A at all (pair pruning). Rows not decided here go to the LP tests.
-
-    Returns a bool array over the rows (True: redundant).
-    """
-    m, nm = nrm.M.shape
-    visited = state["visited"]
-    possible, compat = state["possible"], state["compat"]
-    mask = 0
-    allowed = possible
-    for i in act:
-        mask |= 1 << i
-        allowed &= compat[i]
-    act_a = np.asarray(act, dtype=np.int64)
-    drop = np.zeros(len(ids), dtype=bool)
-    for p, code in enumerate(ids):
-        if code < 0:
-            continue
-        if code < m:
-            drop[p] = visited.get(mask & ~(1 << int(code))) == _EMPTY
-            continue
-        j = int(code) - m
-        if not (allowed >> j) & 1:
-            drop[p] = True  # j is never active together with all of A
-            continue
-        sup = mask | (1 << j)
-        st = visited.get(sup)
-        if st == _EMPTY:
-            drop[p] = True
-        elif (st == _LICQ or (st is None and len(act) == nm)) and len(act):
-            alpha = Kinv @ nrm.MM[act_a, j]
-            pos = np.flatnonzero(alpha > 1e-12)
-            if len(pos) and all(visited.get(sup & ~(1 << int(act_a[k]))) == _EMPTY for k in pos):
-                drop[p] = True
-    return drop
-
-
-def _finalise_new(nrm, H, F, G, W, S, c, state, fin, counter, progress, time_limit, t0):
-    """Redundancy removal, bounding box, Chebyshev ball and law of the newly kept regions.
-
-    ``progress`` is called as ``progress(regions_found, regions_left_to_clean, elapsed_s)``.
-    """
-    n = fin.n
-    rng = np.random.default_rng(12345)
-    kept = state["kept"]
-    last = time.perf_counter()
-    for pos, (_, act, _) in enumerate(kept[fin.done :], start=fin.done):
-        now = time.perf_counter()
-        if now - last >= 0.2:
-            last = now
-            if progress is not None:
-                progress(len(kept), len(kept) - pos, now - t0)
-            if time_limit is not None and now - t0 > time_limit:
-                raise BuildLimitError(
-                    f"mpQP build stopped at the time limit of {time_limit:g} s while cleaning "
-                    f"up regions ({len(kept)} found, {len(kept) - pos} left to clean)"
-                )
-        Kinv = _licq_factor(nrm, act) if act else None
-        R, r, _, ids = _region_rows(nrm, act, Kinv, with_ids=True)
-        if _USE_EXPLORATION_CERTIFICATES:
-            drop = _known_redundant(nrm, act, ids, Kinv, state)
-        else:
-            drop = np.zeros(len(r), dtype=bool)
-        state["rows_known_redundant"] += int(drop.sum())
-        Rm, rm, cc, rad, bbox = _minimal_rows(R[~drop], r[~drop], n, counter, rng)
-        fin.R.append(Rm)
-        fin.r.append(rm)
-        fin.acts.append(act)
-        fin.bbox.append(bbox)
-        fin.cheb.append((cc, rad))
-        fin.laws.append(_affine_law(H, F, G, W, S, c, nrm.rows[act]))
-    fin.done = len(kept)
