@@ -111,7 +111,7 @@ _INF = 1e30
 #: Candidate status in the visited map (see _evaluate).
 _EMPTY, _THIN, _KEPT, _LICQ, _LEX = 0, 1, 2, 3, 4
 #: Version of the engine (part of the cache key the lead computes).
-ENGINE_VERSION = "1"
+ENGINE_VERSION = "2"
 
 
 class BuildLimitError(RuntimeError):
@@ -873,13 +873,15 @@ def _neighbours(nrm, act, mask, code, Kinv):
     return [sup & ~(1 << act[k]) for k in np.flatnonzero(alpha > 1e-12)]
 
 
-def _step_across(nrm, Rm, rm, p, tol, counter, state):
+def _step_across(nrm, Rm, rm, p, tol, counter, state, over_thin):
     """Find the region beyond facet ``p`` of {Rm θ̃ ≤ rm} by QPs at points just outside it.
 
     The facet's Chebyshev centre (an LP in the facet's hyperplane) is stepped outwards along
-    the facet normal by δ = min(tol, ρ_f/2), then 4·tol and 32·tol, until the QP's active set
-    is a kept region: stepping over neighbours thinner than tol, which are not kept. An
-    infeasible QP ends the walk (the facet bounds the feasible set).
+    the facet normal by δ = min(tol, ρ_f/2) (a degenerate neighbour, not one of
+    :func:`_neighbours`), then 4·tol and 32·tol, until the QP's active set is a kept region.
+    ``over_thin``: the neighbour is known to be thinner than tol, so the first, short step
+    would only land in it and is skipped. An infeasible QP ends the walk (the facet bounds the
+    feasible set).
     """
     n = Rm.shape[1]
     k = len(rm)
@@ -898,7 +900,8 @@ def _step_across(nrm, Rm, rm, p, tol, counter, state):
         return  # the row meets the region in a lower-dimensional face only
     state["steps"] += 1
     centre, rho_f = y[:n], y[n]
-    for delta in sorted({min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol}):
+    steps = (4.0 * tol, 32.0 * tol) if over_thin else (min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol)
+    for delta in steps:
         th = np.clip(centre + delta * Rm[p], -1.0, 1.0)
         if len(nrm.t) and np.any(nrm.T @ th > nrm.t):
             return  # a parameter-only constraint fails: infeasible beyond
@@ -951,9 +954,13 @@ def _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, seeds, state, fin)
             cands = _neighbours(nrm, act, mask, int(idm[p]), Kinv)
             if not cands:
                 continue
-            if any(_evaluate(nrm, cm, tol, counter, state) == _KEPT for cm in cands):
-                continue
-            _step_across(nrm, Rm, rm, p, tol, counter, state)
+            sts = []
+            for cm in cands:
+                sts.append(_evaluate(nrm, cm, tol, counter, state))
+                if sts[-1] == _KEPT:
+                    break
+            else:
+                _step_across(nrm, Rm, rm, p, tol, counter, state, over_thin=_THIN in sts)
 
 
 # --------------------------------------------------------------------------------------------

@@ -197,7 +197,7 @@ def test_key_minus_zero_is_zero_and_engine_version_counts(monkeypatch):
     q = {"F": np.array([[-0.0, 1.0]])}
     assert cache.cache_key(p, {"tol": 0.0}) == cache.cache_key(q, {"tol": -0.0})
     k = cache.cache_key(p, {"tol": 0.0})
-    monkeypatch.setattr(cache, "ENGINE_VERSION", "2")
+    monkeypatch.setattr(cache, "ENGINE_VERSION", cache.ENGINE_VERSION + "-next")
     assert cache.cache_key(p, {"tol": 0.0}) != k
 
 
