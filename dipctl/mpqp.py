@@ -70,8 +70,8 @@ in θ̃ is at least ``tol``, and a point θ is inside region i when ``min(b_i - 
 
 from __future__ import annotations
 
+import math
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 
 import daqp
@@ -569,16 +569,42 @@ def _region_radius(R, r, n, counter):
 
 
 def _licq_factor(nrm, act):
-    """(M_A M_Aᵀ)⁻¹, or None when LICQ fails (a Cholesky diagonal below ``_LICQ_TOL``)."""
-    K = nrm.MM[act][:, act]
-    try:
-        Lk = np.linalg.cholesky(K)
-    except np.linalg.LinAlgError:
-        return None
-    if np.min(np.diag(Lk)) < _LICQ_TOL:
-        return None
-    Li = np.linalg.inv(Lk)
-    return Li.T @ Li
+    """(M_A M_Aᵀ)⁻¹, or None when LICQ fails (a Cholesky diagonal below ``_LICQ_TOL``).
+
+    Active sets have at most nz (a handful of) rows, so the Cholesky factor and its inverse
+    are computed with plain floats: numpy's per-call overhead would cost ~100 µs here.
+    """
+    K = nrm.MM[np.ix_(act, act)].tolist()
+    k = len(act)
+    L = [[0.0] * k for _ in range(k)]
+    for i in range(k):
+        Li = L[i]
+        for j in range(i + 1):
+            Lj = L[j]
+            acc = K[i][j] - sum(Li[t] * Lj[t] for t in range(j))
+            if i == j:
+                if acc <= _LICQ_TOL * _LICQ_TOL:
+                    return None
+                Li[i] = math.sqrt(acc)
+            else:
+                Li[j] = acc / Lj[j]
+    # Inverse of the lower-triangular factor, then K⁻¹ = L⁻ᵀ L⁻¹.
+    Linv = [[0.0] * k for _ in range(k)]
+    for i in range(k):
+        Linv[i][i] = 1.0 / L[i][i]
+        for j in range(i):
+            Linv[i][j] = -sum(L[i][t] * Linv[t][j] for t in range(j, i)) / L[i][i]
+    return np.array(
+        [[sum(Linv[t][i] * Linv[t][j] for t in range(max(i, j), k)) for j in range(k)]
+         for i in range(k)]
+    )
+
+
+def _licq_extends(nrm, act, j, Kinv):
+    """Whether A ∪ {j} still satisfies LICQ, from A's K⁻¹: the new Cholesky diagonal is
+    sqrt(1 - M_j M_Aᵀ K⁻¹ M_A M_jᵀ) (unit rows)."""
+    v = nrm.MM[act, j]
+    return 1.0 - v @ Kinv @ v > _LICQ_TOL * _LICQ_TOL
 
 
 def _region_rows(nrm, act, Kinv, with_ids=False):
@@ -608,14 +634,15 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
         mask[act] = False
         inact = np.flatnonzero(mask)
         # Affine data [E | d] of λ_A = -K⁻¹(d_A + E_A θ̃) and of the slacks
-        # d_I + E_I θ̃ - P(d_A + E_A θ̃) with P = MM[I, A] K⁻¹.
+        # d_I + E_I θ̃ - P(d_A + E_A θ̃) with P = MM[I, A] K⁻¹ (computed for every row, then the
+        # active ones are left out: cheaper than gathering the inactive rows first).
         KiED = Kinv @ nrm.ED[act]  # (na, n+1)
-        MIA = nrm.MM[act].T[inact]  # (m - na, na)
-        SL = nrm.ED[inact] - MIA @ KiED
+        MA = nrm.MM[:, act]  # (m, na)
+        SL = (nrm.ED - MA @ KiED)[mask]
         X = np.concatenate([-KiED, SL, nrm.TD])  # rows: value(θ̃) = X[:, :n] θ̃ + X[:, n] ≥ 0
     else:
         inact = np.arange(m)
-        MIA = np.zeros((m, 0))
+        MA = np.zeros((m, 0))
         X = np.concatenate([nrm.ED, nrm.TD])
     # value ≥ 0  <=>  -X[:, :n] θ̃ ≤ X[:, n].
     R = -X[:, : n1 - 1]
@@ -623,23 +650,24 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
     norms = np.sqrt(np.einsum("ij,ij->i", R, R))
     const = norms <= _ZERO_ROW * np.maximum(1.0, np.abs(r))
     status = "ok"
-    if const.any():
+    any_const = const.any()
+    if any_const:
         if np.any(r[const] < -_ZERO_CONST):
             return (None, None, "empty", None) if with_ids else (None, None, "empty")
         for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
             if pos >= m:
                 continue  # parameter-only rows never vanish (zero ones were removed)
-            if not _lex_positive(act, inact, Kinv, MIA, pos):
+            if not _lex_positive(act, inact, Kinv, MA[inact], pos):
                 status = "lex"
                 break
-    keep = ~const
-    R, r, norms = R[keep], r[keep], norms[keep]
+        keep = ~const
+        R, r, norms = R[keep], r[keep], norms[keep]
     inv = 1.0 / norms
     if with_ids:
         ids = np.concatenate(
             [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
         )
-        return R * inv[:, None], r * inv, status, ids[keep]
+        return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
     return R * inv[:, None], r * inv, status
 
 
@@ -808,47 +836,31 @@ def _feasible_parameter(nrm, counter):
     return th
 
 
-def _evaluate(nrm, mask, tol, counter, state):
-    """Status of the active set ``mask`` (computed once, then looked up in ``state["visited"]``).
+def _candidate(nrm, mask, tol, counter):
+    """Status of the active set ``mask`` and, when kept, its region: (status, data).
 
     _LICQ: more rows than variables, or LICQ fails; _EMPTY: no parameter satisfies its region's
     inequalities, even relaxed by _TOUCH; _LEX: rejected by the lexicographic rule (another
     active set describes the same region); _THIN: non-empty but thinner than tol (dropped);
-    _KEPT: kept, and queued in ``state["pending"]`` for clean-up and the facet walk.
+    _KEPT: data = (act, K⁻¹, R, r, ids) from :func:`_region_rows`.
     """
-    visited = state["visited"]
-    st = visited.get(mask)
-    if st is not None:
-        return st
-    state["candidates"] += 1
     act = _bits(mask)
     nz = nrm.M.shape[1]
     Kinv = None
     if len(act) > nz or (act and (Kinv := _licq_factor(nrm, act)) is None):
-        state["licq_failures"] += 1
-        visited[mask] = _LICQ
-        return _LICQ
+        return _LICQ, None
     R, r, status, ids = _region_rows(nrm, act, Kinv, with_ids=True)
     if status == "empty":
-        st = _EMPTY
-    elif status == "lex":
-        st = _LEX
-        state["lex"] += 1
-    else:
-        n = nrm.E.shape[1]
-        x, rad = _region_radius(R, r, n, counter)
-        if tol - _LP_FUZZ <= rad < tol:
-            x, rad = _refine_radius(R, r, n, counter, x, rad)
-        if rad >= tol:
-            st = _KEPT
-            state["pending"].append((mask, act, Kinv, R, r, ids))
-        elif rad >= -_TOUCH:
-            st = _THIN
-            state["thin"] += 1
-        else:
-            st = _EMPTY
-    visited[mask] = st
-    return st
+        return _EMPTY, None
+    if status == "lex":
+        return _LEX, None
+    n = nrm.E.shape[1]
+    x, rad = _region_radius(R, r, n, counter)
+    if tol - _LP_FUZZ <= rad < tol:
+        x, rad = _refine_radius(R, r, n, counter, x, rad)
+    if rad >= tol:
+        return _KEPT, (act, Kinv, R, r, ids)
+    return (_THIN if rad >= -_TOUCH else _EMPTY), None
 
 
 def _neighbours(nrm, act, mask, code, Kinv):
@@ -859,29 +871,26 @@ def _neighbours(nrm, act, mask, code, Kinv):
     that satisfies LICQ, and otherwise (M_j = Σ α_k M_k over A) a swap (A ∪ {j}) minus {k} with
     α_k > 0, the ratio test of the multiplier segment. No such k: the facet bounds the feasible
     set (for α ≤ 0 the constraints of A ∪ {j} are inconsistent beyond it), and [] is returned.
-    These are the neighbours of the non-degenerate case; the facet walk falls back to a QP
-    beyond the facet when none of them is kept.
+    These are the neighbours of the non-degenerate case; the walk falls back to QPs beyond
+    the facet when none of them is kept or thin (:func:`_step_across`).
     """
     m, nz = nrm.M.shape
     if code < m:
         return [mask & ~(1 << code)]
     j = code - m
     sup = mask | (1 << j)
-    if not act or (len(act) < nz and _licq_factor(nrm, act + [j]) is not None):
+    if not act or (len(act) < nz and _licq_extends(nrm, act, j, Kinv)):
         return [sup]
     alpha = Kinv @ nrm.MM[np.asarray(act), j]
     return [sup & ~(1 << act[k]) for k in np.flatnonzero(alpha > 1e-12)]
 
 
-def _step_across(nrm, Rm, rm, p, tol, counter, state, over_thin):
-    """Find the region beyond facet ``p`` of {Rm θ̃ ≤ rm} by QPs at points just outside it.
+def _step_across(nrm, Rm, rm, p, tol, counter):
+    """Active sets just beyond facet ``p`` of {Rm θ̃ ≤ rm}, by QPs: a list of bit masks.
 
     The facet's Chebyshev centre (an LP in the facet's hyperplane) is stepped outwards along
-    the facet normal by δ = min(tol, ρ_f/2) (a degenerate neighbour, not one of
-    :func:`_neighbours`), then 4·tol and 32·tol, until the QP's active set is a kept region.
-    ``over_thin``: the neighbour is known to be thinner than tol, so the first, short step
-    would only land in it and is skipped. An infeasible QP ends the walk (the facet bounds the
-    feasible set).
+    the facet normal by δ = min(tol, ρ_f/2), 4·tol and 32·tol (so that neighbours thinner than
+    tol are stepped over). An infeasible QP ends the list (the facet bounds the feasible set).
     """
     n = Rm.shape[1]
     k = len(rm)
@@ -897,70 +906,109 @@ def _step_across(nrm, Rm, rm, p, tol, counter, state, over_thin):
         eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL,
     )
     if flag != 1 or y[n] <= 1e-9:
-        return  # the row meets the region in a lower-dimensional face only
-    state["steps"] += 1
+        return []  # the row meets the region in a lower-dimensional face only
     centre, rho_f = y[:n], y[n]
-    steps = (4.0 * tol, 32.0 * tol) if over_thin else (min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol)
-    for delta in steps:
+    out = []
+    for delta in (min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol):
         th = np.clip(centre + delta * Rm[p], -1.0, 1.0)
         if len(nrm.t) and np.any(nrm.T @ th > nrm.t):
-            return  # a parameter-only constraint fails: infeasible beyond
+            break  # a parameter-only constraint fails: infeasible beyond
         act = _qp_active_set(nrm, th, counter)
         if act is None:
-            return
-        mask = 0
-        for i in act:
-            mask |= 1 << i
-        if _evaluate(nrm, mask, tol, counter, state) == _KEPT:
-            return
+            break
+        out.append(sum(1 << i for i in act))
+    return out
 
 
-def _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, seeds, state, fin):
-    """Walk the partition by adjacency from the ``seeds`` (lists of active rows).
+#: The problem, set in each worker process (and in this one) before :func:`_task` runs.
+_TASK = {}
 
-    Every kept region is cleaned up at once (:func:`_minimal_rows`: its facets), and across each
-    facet its neighbour is looked up (:func:`_neighbours`, then :func:`_step_across`), so the
-    work follows the number of regions and their facets, not the number of active-set
-    combinations, and thin candidates are never explored from.
+
+def _task(mask):
+    """Evaluate one candidate; a kept one is also cleaned up, given its law, and its facets'
+    candidate neighbours. Pure given ``_TASK`` (so it runs the same in any worker).
+
+    Returns (mask, status, region or None, lps, qps); region = (act, Rm, rm, centre, radius,
+    bbox, law, facets) with facets = [(row of Rm, candidate masks), ...].
+    """
+    nrm, tol, rays = _TASK["nrm"], _TASK["tol"], _TASK["rays"]
+    counter = _Counter()
+    status, data = _candidate(nrm, mask, tol, counter)
+    region = None
+    if status == _KEPT:
+        act, Kinv, R, r, ids = data
+        n = nrm.E.shape[1]
+        Rm, rm, src, cc, rad, bbox = _minimal_rows(R, r, n, counter, rays)
+        H, F, G, W, S, c = _TASK["qp"]
+        law = _affine_law(H, F, G, W, S, c, nrm.rows[act])
+        facets = [(int(q), _neighbours(nrm, act, mask, int(ids[src[q]]), Kinv))
+                  for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
+        region = (act, Rm, rm, cc, rad, bbox, law, facets)
+    return mask, status, region, counter.lps, counter.qps
+
+
+def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
+    """Walk the partition by adjacency, in rounds, from the ``seeds`` (lists of active rows).
+
+    Each round evaluates a batch of new candidates (in ``pool``'s worker processes if given:
+    every task is independent); a kept region is cleaned up at once and its facets name the
+    next round's candidates (:func:`_neighbours`), so the work follows the number of regions
+    and their facets, not the number of active-set combinations, and thin candidates are never
+    explored from. A facet whose candidates all come back empty, rejected or failing LICQ (a
+    degenerate one) is crossed by QPs (:func:`_step_across`).
     """
     max_regions, time_limit, progress = limits
-    n = nrm.E.shape[1]
-    pending = state["pending"]
-    for s in seeds:
-        mask = 0
-        for i in s:
-            mask |= 1 << i
-        _evaluate(nrm, mask, tol, counter, state)
+    visited = state["visited"]
+    frontier = sorted({sum(1 << i for i in s) for s in seeds} - visited.keys())
+    deferred = []  # (Rm, rm, row, candidates) waiting for the candidates' statuses
     last = time.perf_counter()
-    while pending:
-        now = time.perf_counter()
-        if progress is not None and now - last >= 0.2:
-            progress(len(fin.r), len(pending), now - t0)
-            last = now
-        if time_limit is not None and now - t0 > time_limit:
-            raise BuildLimitError(
-                f"mpQP build stopped at the time limit of {time_limit:g} s with "
-                f"{len(fin.r)} regions found and {len(pending)} still to explore"
-            )
-        if max_regions is not None and len(fin.r) >= max_regions:
-            raise BuildLimitError(
-                f"mpQP build stopped: more than max_regions={max_regions} regions "
-                f"({len(fin.r)} found, {len(pending)} still to explore)"
-            )
-        mask, act, Kinv, R, r, ids = pending.popleft()
-        Rm, rm, idm, cc, rad, bbox = _minimal_rows(R, r, ids, n, counter, state["rng"])
-        fin.add(Rm, rm, act, bbox, cc, rad, _affine_law(H, F, G, W, S, c, nrm.rows[act]))
-        for p in np.flatnonzero(idm >= 0):
-            cands = _neighbours(nrm, act, mask, int(idm[p]), Kinv)
-            if not cands:
-                continue
-            sts = []
-            for cm in cands:
-                sts.append(_evaluate(nrm, cm, tol, counter, state))
-                if sts[-1] == _KEPT:
-                    break
-            else:
-                _step_across(nrm, Rm, rm, p, tol, counter, state, over_thin=_THIN in sts)
+    while frontier:
+        results = pool.map(_task, frontier)
+        nxt = set()
+        for mask, status, region, lps, qps in results:
+            counter.lps += lps
+            counter.qps += qps
+            state["candidates"] += 1
+            visited[mask] = status
+            state[_STATUS_NAME[status]] += 1
+            if region is not None:
+                act, Rm, rm, cc, rad, bbox, law, facets = region
+                fin.add(Rm, rm, act, bbox, cc, rad, law)
+                for q, cands in facets:
+                    if not cands or any(visited.get(cm) == _KEPT for cm in cands):
+                        continue
+                    nxt.update(cm for cm in cands if cm not in visited)
+                    deferred.append((Rm, rm, q, cands))
+            now = time.perf_counter()
+            if progress is not None and now - last >= 0.2:
+                progress(len(fin.r), len(nxt), now - t0)
+                last = now
+            if time_limit is not None and now - t0 > time_limit:
+                raise BuildLimitError(
+                    f"mpQP build stopped at the time limit of {time_limit:g} s with "
+                    f"{len(fin.r)} regions found and {len(nxt)} candidates queued"
+                )
+            if max_regions is not None and len(fin.r) > max_regions:
+                raise BuildLimitError(
+                    f"mpQP build stopped: more than max_regions={max_regions} regions "
+                    f"({len(fin.r)} found, {len(nxt)} candidates queued)"
+                )
+        # Degenerate facets, once their candidates are decided.
+        waiting = []
+        for item in deferred:
+            sts = [visited.get(cm) for cm in item[3]]
+            if None in sts:
+                waiting.append(item)
+            elif _KEPT not in sts and _THIN not in sts:
+                state["steps"] += 1
+                nxt.update(cm for cm in _step_across(nrm, *item[:3], tol, counter)
+                           if cm not in visited)
+        deferred = waiting
+        frontier = sorted(nxt - visited.keys())
+
+
+_STATUS_NAME = {_EMPTY: "empty", _THIN: "thin", _KEPT: "kept", _LICQ: "licq_failures",
+                _LEX: "lex"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -984,6 +1032,7 @@ def solve_mpqp(
     progress=None,
     repair_samples=2000,
     seed=0,
+    workers=None,
 ):
     r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
 
@@ -1017,6 +1066,9 @@ def solve_mpqp(
         Random parameters checked after the exploration (see module docstring); 0 disables.
     seed : int
         Seed of those samples.
+    workers : int, optional
+        Processes for the exploration (default: the CPUs this process may use, at most 8).
+        The result does not depend on it; small problems always run in-process.
 
     Returns
     -------
@@ -1046,7 +1098,18 @@ def solve_mpqp(
             progress,
             repair_samples,
             seed,
+            _default_workers() if workers is None else workers,
         )
+
+
+def _default_workers():
+    import os
+
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(8, cpus))
 
 
 def _check(H, F, G, W, S, lower, upper, c):
@@ -1105,7 +1168,8 @@ def _check(H, F, G, W, S, lower, upper, c):
 
 
 def _solve(
-    H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed
+    H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
+    workers,
 ):
     t0 = time.perf_counter()
     H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
@@ -1114,9 +1178,9 @@ def _solve(
     nrm = _normalise(H, F, G, W, S, c, lower, upper)
     state = {
         "visited": {},
-        "pending": deque(),
-        "rng": np.random.default_rng(12345),
         "candidates": 0,
+        "kept": 0,
+        "empty": 0,
         "licq_failures": 0,
         "thin": 0,
         "steps": 0,
@@ -1138,29 +1202,14 @@ def _solve(
             seeds = [] if act0 is None else [act0]
     t_explore = time.perf_counter()
     if seeds:
-        _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, seeds, state, fin)
-        # Repair check: random parameters that no kept region contains get a QP solve.
-        rng = np.random.default_rng(seed)
-        samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
-        for _ in range(10 if repair_samples else 0):
-            Rs, rs, offs = fin.stacked()
-            miss = np.flatnonzero(_regions.locate_all(Rs, rs, offs, samples, tol) < 0)
-            new_seeds = []
-            for k in miss:
-                if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
-                    continue  # violates a parameter-only constraint: infeasible
-                act, _ = _initial_active_set(nrm, counter, samples[k])
-                if act is None:
-                    continue  # infeasible parameter: correctly outside every region
-                mask = sum(1 << i for i in act)
-                if mask not in state["visited"]:
-                    new_seeds.append(act)
-                else:
-                    state["unresolved"] += 1  # in a thin region (or on a dropped face)
-            if not new_seeds:
-                break
-            state["repairs"] += len(new_seeds)
-            _explore(nrm, H, F, G, W, S, c, tol, counter, limits, t0, new_seeds, state, fin)
+        _TASK.update(nrm=nrm, tol=tol, qp=(H, F, G, W, S, c),
+                     rays=np.random.default_rng(12345).standard_normal((n, 64 * n)))
+        try:
+            with _Pool(workers) as pool:
+                _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
+                _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
+        finally:
+            _TASK.clear()
     stats_extra["explore_seconds"] = time.perf_counter() - t_explore
     part = fin.partition(nrm, H, F, G, W, S, c, lower, upper, tol)
     stats = {
@@ -1170,16 +1219,79 @@ def _solve(
         "constraints_used": int(nrm.M.shape[0]),
         "licq_failures": state["licq_failures"],
         "thin": state["thin"],
+        "empty": state["empty"],
         "facet_steps": state["steps"],
         "lex_rejected": state["lex"],
         "repairs": state["repairs"],
         "unresolved": state["unresolved"],
+        "workers": _Pool.used,
         **stats_extra,
         "build_seconds": time.perf_counter() - t0,
     }
     if progress is not None:
         progress(part["n_regions"], 0, stats["build_seconds"])
     return Partition(**{**part, "stats": stats})
+
+
+def _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed):
+    """Repair check: random parameters that no kept region contains get a QP solve, and the
+    walk restarts from any optimal active set not seen yet (``state["repairs"]``)."""
+    n = nrm.E.shape[1]
+    rng = np.random.default_rng(seed)
+    samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
+    for _ in range(10 if repair_samples else 0):
+        Rs, rs, offs = fin.stacked()
+        miss = np.flatnonzero(_regions.locate_all(Rs, rs, offs, samples, tol) < 0)
+        new_seeds = []
+        for k in miss:
+            if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
+                continue  # violates a parameter-only constraint: infeasible
+            act, _ = _initial_active_set(nrm, counter, samples[k])
+            if act is None:
+                continue  # infeasible parameter: correctly outside every region
+            if sum(1 << i for i in act) not in state["visited"]:
+                new_seeds.append(act)
+            else:
+                state["unresolved"] += 1  # in a thin region (or on a dropped face)
+        if not new_seeds:
+            break
+        state["repairs"] += len(new_seeds)
+        _explore(nrm, tol, counter, limits, t0, new_seeds, state, fin, pool)
+
+
+class _Pool:
+    """Worker processes for the walk, started on first use (small problems never pay for
+    them) by fork, so that they inherit ``_TASK``; ``workers`` 1 runs everything in-process.
+    ``_Pool.used`` is the number of processes the last build used."""
+
+    #: Rounds with fewer candidates than this run in-process.
+    MIN_BATCH = 48
+    used = 1
+
+    def __init__(self, workers):
+        self.workers = max(1, int(workers))
+        self.pool = None
+        _Pool.used = 1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+    def map(self, fn, items):
+        """``map(fn, items)`` in order, in the workers when the batch is large enough."""
+        if self.workers == 1 or len(items) < self.MIN_BATCH:
+            return map(fn, items)
+        if self.pool is None:
+            import multiprocessing
+
+            self.pool = multiprocessing.get_context("fork").Pool(self.workers)
+            _Pool.used = self.workers
+        chunk = max(1, min(32, len(items) // (4 * self.workers)))
+        return self.pool.imap(fn, items, chunksize=chunk)
 
 
 def _lp_min(R, r, f, n, counter):
@@ -1202,8 +1314,9 @@ def _lp_min(R, r, f, n, counter):
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
 
 
-def _minimal_rows(R, r, ids, n, counter, rng):
-    """Non-redundant rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows), Chebyshev ball and box.
+def _minimal_rows(R, r, n, counter, rays):
+    """Rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows) without the redundant ones, Chebyshev
+    ball and bounding box.
 
     1. Rows that hold on the whole box (r - ‖R‖₁ ≥ 0) are dropped (vectorised).
     2. One LP gives the Chebyshev ball (redundant rows do not change it).
@@ -1214,21 +1327,21 @@ def _minimal_rows(R, r, ids, n, counter, rng):
        tests too (dropping a redundant row does not change the polytope).
     5. The bounding box of the result (2·nθ small LPs).
 
-    ``ids`` (shape (len(r),)) are the rows' origins (see :func:`_region_rows`); the box's rows
-    get -2.
+    ``rays``: the directions, shape (n, k), the same for every region (so that the result does
+    not depend on the order in which regions are processed).
 
-    Returns (R_min, r_min, ids_min, centre (n,), radius, bbox (2, n)), all in scaled units.
+    Returns (R_min, r_min, src, centre (n,), radius, bbox (2, n)), all in scaled units; ``src``
+    (int64) gives each kept row's index in R, -1 for the box's own rows.
     """
     need = r - np.abs(R).sum(axis=1) < 0
     eye = np.eye(n)
     Rn = np.vstack([R[need], eye, -eye])
     rn = np.concatenate([r[need], np.ones(2 * n)])
-    idn = np.concatenate([ids[need], np.full(2 * n, -2, dtype=np.int64)])
+    src = np.concatenate([np.flatnonzero(need), np.full(2 * n, -1, dtype=np.int64)])
     k = len(rn)
     cc, rad = _chebyshev(Rn, rn, n, counter)
-    U = rng.standard_normal((n, 64 * n))
     slack = np.maximum(rn - Rn @ cc, 0.0)
-    speed = Rn @ U
+    speed = Rn @ rays
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(speed > 1e-12, slack[:, None] / speed, np.inf)
     part2 = np.argpartition(t, 1, axis=0)[:2]
@@ -1256,7 +1369,7 @@ def _minimal_rows(R, r, ids, n, counter, rng):
         cc2, rad2 = _chebyshev_highs(Rm, rm, n, box=False)
         if cc2 is not None and rad2 > rad:
             cc, rad = cc2, rad2
-    return Rm, rm, idn[alive], cc, rad, _bbox(Rm, rm, n, counter)
+    return Rm, rm, src[alive], cc, rad, _bbox(Rm, rm, n, counter)
 
 
 def _bbox(R, r, n, counter):

@@ -9,7 +9,8 @@ active-set solution, KKT residual reported) are compared. A check fails when
   (by more than the partition's tolerance) two regions (an overlap);
 - the region's active set differs from the QP's where the QP's is unambiguous (every active
   multiplier and every inactive slack larger than 1e-6);
-- a state where the QP is infeasible lies in a region.
+- a state where the QP is infeasible lies in a region by more than the partition's tolerance
+  (closer than that to a region counts as in it, by the partition's own rule).
 """
 
 from __future__ import annotations
@@ -62,17 +63,18 @@ def verify_law(partition, problem, samples: int = 2000, seed: int = 0,
     max_du = 0.0
     max_dz = 0.0
     max_kkt = 0.0
-    gaps = overlaps = infeasible_located = unsolved = 0
+    gaps = overlaps = unsolved = 0
     active_mismatch = 0
     solvers: dict[str, int] = {}
     worst_state = None
+    infeasible = []
     for i, x in enumerate(X):
         sol = solver.solve(x)
         solvers[sol.solver] = solvers.get(sol.solver, 0) + 1
         r = regions[i]
         if sol.status != "solved":
             if sol.status == "infeasible":
-                infeasible_located += int(r >= 0)
+                infeasible.append(i)
             else:
                 unsolved += 1
             continue
@@ -94,6 +96,10 @@ def verify_law(partition, problem, samples: int = 2000, seed: int = 0,
         if progress is not None and i % 200 == 0:
             progress(i, X.shape[0])
     overlaps = int((_membership_counts(partition, X, partition.tol) > 1).sum())
+    # Within tol of a region counts as in it (the partition's rule), so only an infeasible
+    # state deeper inside a region than that is an error.
+    infeasible_located = int((_membership_counts(partition, X[infeasible], partition.tol) > 0)
+                             .sum()) if infeasible else 0
     ok = (max_du <= du_tol and gaps == 0 and overlaps == 0 and active_mismatch == 0
           and infeasible_located == 0 and unsolved == 0)
     return {
