@@ -105,6 +105,8 @@ _LP_FUZZ = 3e-6
 #: rows is below its right-hand side by this much (scaled units; the LP's accuracy on thin
 #: slabs is a few 1e-7).
 _REDUNDANCY_SLOP = 1e-6
+#: Rows in the small LP that decides most thin candidates (see _candidate).
+_SUBSET_ROWS = 24
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
@@ -423,6 +425,23 @@ def _chebyshev_highs(R, r, n, box):
     return res.x[:n], float(res.x[n])
 
 
+_BUF = {"low": np.full(0, -_INF), "sense": np.zeros(0, dtype=np.int32)}
+
+
+def _lp_bounds(k):
+    """Lower bounds (-inf) and sense flags (0) for k inequality rows, as views of buffers
+    reused across calls (daqp reads them only): the per-call allocations otherwise cost
+    about as much as a small LP."""
+    if len(_BUF["low"]) < k:
+        size = max(k, 2 * len(_BUF["low"]), 256)
+        _BUF["low"] = np.full(size, -_INF)
+        _BUF["sense"] = np.zeros(size, dtype=np.int32)
+    return _BUF["low"][:k], _BUF["sense"][:k]
+
+
+_COST_LAST = {nv: np.concatenate([np.zeros(nv - 1), [-1.0]]) for nv in range(1, 64)}
+
+
 def _chebyshev(R, r, n, counter):
     """Chebyshev ball of {θ̃ : R θ̃ ≤ r} (unit rows; the box must be among the rows).
 
@@ -439,17 +458,10 @@ def _max_last(Ar, br, counter):
     """
     counter.lps += 1
     k, nv = Ar.shape
-    f = np.zeros(nv)
-    f[-1] = -1.0
+    f = _COST_LAST[nv]
+    low, sense = _lp_bounds(k)
     y, _, flag, _ = daqp.solve(
-        _ZEROS2[nv],
-        f,
-        Ar,
-        br,
-        np.full(k, -_INF),
-        np.zeros(k, dtype=np.int32),
-        eps_prox=1e-2,
-        primal_tol=_DAQP_PRIMAL_TOL,
+        _ZEROS2[nv], f, Ar, br, low, sense, eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL
     )
     if flag != 1:
         from scipy.optimize import linprog
@@ -556,11 +568,21 @@ def _region_radius(R, r, n, counter):
     daqp's least-distance solves do that unreliably on the thin slabs of the study's problem.
     Rows that hold on the whole box cannot touch a ball inside it and are left out.
     """
-    need = r - np.abs(R).sum(axis=1) < 0
-    eye = np.eye(n)
-    return _chebyshev(
-        np.vstack([R[need], eye, -eye]), np.concatenate([r[need], np.ones(2 * n)]), n, counter
-    )
+    need = r < np.abs(R).sum(axis=1)
+    k = int(need.sum())
+    Ar = np.empty((k + 2 * n, n + 1))
+    Ar[:k, :n] = R[need]
+    Ar[:k, n] = 1.0
+    Ar[k:] = _BOX_BALL[n]
+    br = np.ones(k + 2 * n)
+    br[:k] = r[need]
+    y = _max_last(Ar, br, counter)
+    return y[:n], float(y[n])
+
+
+#: The box's rows in the Chebyshev LP, [I 1; -I 1], by dimension.
+_BOX_BALL = {n: np.hstack([np.vstack([np.eye(n), -np.eye(n)]), np.ones((2 * n, 1))])
+             for n in range(1, 64)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -836,13 +858,14 @@ def _feasible_parameter(nrm, counter):
     return th
 
 
-def _candidate(nrm, mask, tol, counter):
+def _candidate(nrm, mask, tol, counter, point=None):
     """Status of the active set ``mask`` and, when kept, its region: (status, data).
 
     _LICQ: more rows than variables, or LICQ fails; _EMPTY: no parameter satisfies its region's
     inequalities, even relaxed by _TOUCH; _LEX: rejected by the lexicographic rule (another
     active set describes the same region); _THIN: non-empty but thinner than tol (dropped);
-    _KEPT: data = (act, K⁻¹, R, r, ids) from :func:`_region_rows`.
+    _KEPT: data = (act, K⁻¹, R, r, ids) from :func:`_region_rows`. ``point`` (θ̃, optional):
+    a point where the candidate is expected, or on its boundary (see below).
     """
     act = _bits(mask)
     nz = nrm.M.shape[1]
@@ -855,6 +878,17 @@ def _candidate(nrm, mask, tol, counter):
     if status == "lex":
         return _LEX, None
     n = nrm.E.shape[1]
+    if point is not None and len(r) > 4 * _SUBSET_ROWS:
+        # Most candidates are slivers. The Chebyshev radius over a subset of the rows (here
+        # those tightest at ``point``, a point of the region's closure, plus the box) bounds
+        # the true one from above, so a small one decides "thin" (or "empty") with a small
+        # LP. daqp's radius is a lower bound within _LP_FUZZ, hence the margins.
+        pick = np.argpartition(r - R @ point, _SUBSET_ROWS)[:_SUBSET_ROWS]
+        _, rad = _region_radius(R[pick], r[pick], n, counter)
+        if rad < -_TOUCH - _LP_FUZZ:
+            return _EMPTY, None
+        if -_TOUCH <= rad < tol - _LP_FUZZ:
+            return _THIN, None
     x, rad = _region_radius(R, r, n, counter)
     if tol - _LP_FUZZ <= rad < tol:
         x, rad = _refine_radius(R, r, n, counter, x, rad)
@@ -885,63 +919,43 @@ def _neighbours(nrm, act, mask, code, Kinv):
     return [sup & ~(1 << act[k]) for k in np.flatnonzero(alpha > 1e-12)]
 
 
-def _step_across(nrm, Rm, rm, p, tol, counter):
-    """Active sets just beyond facet ``p`` of {Rm θ̃ ≤ rm}, by QPs: a list of bit masks.
-
-    The facet's Chebyshev centre (an LP in the facet's hyperplane) is stepped outwards along
-    the facet normal by δ = min(tol, ρ_f/2), 4·tol and 32·tol (so that neighbours thinner than
-    tol are stepped over). An infeasible QP ends the list (the facet bounds the feasible set).
-    """
-    n = Rm.shape[1]
-    k = len(rm)
-    Ar = np.hstack([Rm, np.ones((k, 1))])
-    Ar[p, -1] = 0.0
-    low = np.full(k, -_INF)
-    low[p] = rm[p]  # equality: the ball's centre on the facet
-    f = np.zeros(n + 1)
-    f[-1] = -1.0
-    counter.lps += 1
-    y, _, flag, _ = daqp.solve(
-        _ZEROS2[n + 1], f, Ar, rm, low, np.zeros(k, dtype=np.int32),
-        eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL,
-    )
-    if flag != 1 or y[n] <= 1e-9:
-        return []  # the row meets the region in a lower-dimensional face only
-    centre, rho_f = y[:n], y[n]
-    out = []
-    for delta in (min(tol, 0.5 * rho_f), 4.0 * tol, 32.0 * tol):
-        th = np.clip(centre + delta * Rm[p], -1.0, 1.0)
-        if len(nrm.t) and np.any(nrm.T @ th > nrm.t):
-            break  # a parameter-only constraint fails: infeasible beyond
-        act = _qp_active_set(nrm, th, counter)
-        if act is None:
-            break
-        out.append(sum(1 << i for i in act))
-    return out
+def _step_active_set(point):
+    """Optimal active set (bit mask) at ``point`` (θ̃), or None where the QP is infeasible:
+    the task that crosses a facet (see :func:`_explore`)."""
+    nrm = _TASK["nrm"]
+    counter = _Counter()
+    if len(nrm.t) and np.any(nrm.T @ point > nrm.t):
+        return None, 0, 0  # a parameter-only constraint fails
+    act = _qp_active_set(nrm, point, counter)
+    return (None if act is None else sum(1 << i for i in act)), counter.lps, counter.qps
 
 
 #: The problem, set in each worker process (and in this one) before :func:`_task` runs.
 _TASK = {}
 
 
-def _task(mask):
+def _task(item):
     """Evaluate one candidate; a kept one is also cleaned up, given its law, and its facets'
     candidate neighbours. Pure given ``_TASK`` (so it runs the same in any worker).
 
+    ``item`` = (mask, point or None), see :func:`_candidate`.
+
     Returns (mask, status, region or None, lps, qps); region = (act, Rm, rm, centre, radius,
-    bbox, law, facets) with facets = [(row of Rm, candidate masks), ...].
+    bbox, law, facets) with facets = [(candidate masks, exit point, exit direction, reach),
+    ...] (see :func:`_minimal_rows`).
     """
     nrm, tol, rays = _TASK["nrm"], _TASK["tol"], _TASK["rays"]
+    mask, point = item
     counter = _Counter()
-    status, data = _candidate(nrm, mask, tol, counter)
+    status, data = _candidate(nrm, mask, tol, counter, point)
     region = None
     if status == _KEPT:
         act, Kinv, R, r, ids = data
         n = nrm.E.shape[1]
-        Rm, rm, src, cc, rad, bbox = _minimal_rows(R, r, n, counter, rays)
+        Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays)
         H, F, G, W, S, c = _TASK["qp"]
         law = _affine_law(H, F, G, W, S, c, nrm.rows[act])
-        facets = [(int(q), _neighbours(nrm, act, mask, int(ids[src[q]]), Kinv))
+        facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q])
                   for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
         region = (act, Rm, rm, cc, rad, bbox, law, facets)
     return mask, status, region, counter.lps, counter.qps
@@ -954,18 +968,40 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
     every task is independent); a kept region is cleaned up at once and its facets name the
     next round's candidates (:func:`_neighbours`), so the work follows the number of regions
     and their facets, not the number of active-set combinations, and thin candidates are never
-    explored from. A facet whose candidates all come back empty, rejected or failing LICQ (a
-    degenerate one) is crossed by QPs (:func:`_step_across`).
+    explored from. A facet whose candidates come back without a kept region is crossed by QPs
+    at points just beyond it, from the facet's exit (:func:`_minimal_rows`): 4·tol beyond it
+    when the neighbour is thin (the thin region is stepped over: on the full both-constraints
+    problem that finds 58 regions of 1681 that no facet of a kept region leads to directly;
+    32·tol as well found none more), and min(tol, reach/2) first when the candidates were
+    empty, rejected or failed LICQ (a degenerate facet).
     """
     max_regions, time_limit, progress = limits
     visited = state["visited"]
-    frontier = sorted({sum(1 << i for i in s) for s in seeds} - visited.keys())
-    deferred = []  # (Rm, rm, row, candidates) waiting for the candidates' statuses
+    frontier = [(mk, None) for mk in sorted({sum(1 << i for i in s) for s in seeds})
+                if mk not in visited]
+    deferred = []  # facets waiting for their candidates' statuses
     last = time.perf_counter()
+
+    def check_limits(queued):
+        nonlocal last
+        now = time.perf_counter()
+        if progress is not None and now - last >= 0.2:
+            progress(len(fin.r), queued, now - t0)
+            last = now
+        if time_limit is not None and now - t0 > time_limit:
+            raise BuildLimitError(
+                f"mpQP build stopped at the time limit of {time_limit:g} s with "
+                f"{len(fin.r)} regions found and {queued} candidates queued"
+            )
+        if max_regions is not None and len(fin.r) > max_regions:
+            raise BuildLimitError(
+                f"mpQP build stopped: more than max_regions={max_regions} regions "
+                f"({len(fin.r)} found, {queued} candidates queued)"
+            )
+
     while frontier:
-        results = pool.map(_task, frontier)
-        nxt = set()
-        for mask, status, region, lps, qps in results:
+        nxt = {}  # candidate -> a point of its closure (the first one found)
+        for mask, status, region, lps, qps in pool.map(_task, frontier):
             counter.lps += lps
             counter.qps += qps
             state["candidates"] += 1
@@ -974,37 +1010,37 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
             if region is not None:
                 act, Rm, rm, cc, rad, bbox, law, facets = region
                 fin.add(Rm, rm, act, bbox, cc, rad, law)
-                for q, cands in facets:
+                for item in facets:
+                    cands = item[0]
                     if not cands or any(visited.get(cm) == _KEPT for cm in cands):
                         continue
-                    nxt.update(cm for cm in cands if cm not in visited)
-                    deferred.append((Rm, rm, q, cands))
-            now = time.perf_counter()
-            if progress is not None and now - last >= 0.2:
-                progress(len(fin.r), len(nxt), now - t0)
-                last = now
-            if time_limit is not None and now - t0 > time_limit:
-                raise BuildLimitError(
-                    f"mpQP build stopped at the time limit of {time_limit:g} s with "
-                    f"{len(fin.r)} regions found and {len(nxt)} candidates queued"
-                )
-            if max_regions is not None and len(fin.r) > max_regions:
-                raise BuildLimitError(
-                    f"mpQP build stopped: more than max_regions={max_regions} regions "
-                    f"({len(fin.r)} found, {len(nxt)} candidates queued)"
-                )
-        # Degenerate facets, once their candidates are decided.
-        waiting = []
-        for item in deferred:
-            sts = [visited.get(cm) for cm in item[3]]
+                    for cm in cands:
+                        if cm not in visited:
+                            nxt.setdefault(cm, item[1])
+                    deferred.append(item)
+            check_limits(len(nxt))
+        # Facets whose candidates are all decided now: cross those without a kept neighbour.
+        points, waiting = [], []
+        for cands, pt, dr, reach in deferred:
+            sts = [visited.get(cm) for cm in cands]
             if None in sts:
-                waiting.append(item)
-            elif _KEPT not in sts and _THIN not in sts:
-                state["steps"] += 1
-                nxt.update(cm for cm in _step_across(nrm, *item[:3], tol, counter)
-                           if cm not in visited)
+                waiting.append((cands, pt, dr, reach))
+                continue
+            if _KEPT in sts:
+                continue
+            steps = (4.0 * tol,)
+            if _THIN not in sts:
+                steps = (min(tol, 0.5 * reach) if reach > 0 else tol,) + steps
+            state["steps"] += 1
+            points.extend(np.clip(pt + delta * dr, -1.0, 1.0) for delta in steps)
         deferred = waiting
-        frontier = sorted(nxt - visited.keys())
+        for th, (mask, lps, qps) in zip(points, pool.map(_step_active_set, points), strict=True):
+            counter.lps += lps
+            counter.qps += qps
+            if mask is not None and mask not in visited:
+                nxt.setdefault(mask, th)
+            check_limits(len(nxt))
+        frontier = [(mk, nxt[mk]) for mk in sorted(nxt) if mk not in visited]
 
 
 _STATUS_NAME = {_EMPTY: "empty", _THIN: "thin", _KEPT: "kept", _LICQ: "licq_failures",
@@ -1297,16 +1333,9 @@ class _Pool:
 def _lp_min(R, r, f, n, counter):
     """min f·θ̃ over {R θ̃ ≤ r} (bounded; unit rows) by daqp's proximal LP mode: (x, ok)."""
     counter.lps += 1
-    k = R.shape[0]
+    low, sense = _lp_bounds(R.shape[0])
     x, _, flag, _ = daqp.solve(
-        _ZEROS2[n],
-        f,
-        R,
-        r,
-        np.full(k, -_INF),
-        np.zeros(k, dtype=np.int32),
-        eps_prox=1e-2,
-        primal_tol=_DAQP_PRIMAL_TOL,
+        _ZEROS2[n], f, R, r, low, sense, eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL
     )
     return x, flag == 1
 
@@ -1330,8 +1359,13 @@ def _minimal_rows(R, r, n, counter, rays):
     ``rays``: the directions, shape (n, k), the same for every region (so that the result does
     not depend on the order in which regions are processed).
 
-    Returns (R_min, r_min, src, centre (n,), radius, bbox (2, n)), all in scaled units; ``src``
-    (int64) gives each kept row's index in R, -1 for the box's own rows.
+    Returns (R_min, r_min, src, centre (n,), radius, bbox (2, n), exits), all in scaled units;
+    ``src`` (int64) gives each kept row's index in R, -1 for the box's own rows. ``exits`` =
+    (point, direction, reach) with shapes (k, n), (k, n), (k,) for the k kept rows: a point
+    on the facet, a direction that leaves through it (R_i · direction = 1: one unit of distance
+    to the facet per unit of step) and how far (in that distance) the step stays inside all the
+    other rows. They come free with the certificates: the ray that hit the facet first, or the
+    segment from the centre to the redundancy LP's maximiser (which satisfies every other row).
     """
     need = r - np.abs(R).sum(axis=1) < 0
     eye = np.eye(n)
@@ -1352,6 +1386,17 @@ def _minimal_rows(R, r, n, counter, rays):
     alive = np.ones(k, dtype=bool)
     facet = np.zeros(k, dtype=bool)
     facet[first[clear]] = True
+    # Exits: by default the centre's projection on the row's plane, along the normal (used only
+    # where no certificate below gives a better one).
+    ex_pt = cc[None, :] + slack[:, None] * Rn
+    ex_dir = Rn.copy()
+    ex_reach = np.zeros(k)
+    cols = np.flatnonzero(clear)
+    rows_hit = first[cols]
+    sp = speed[rows_hit, cols]
+    ex_pt[rows_hit] = cc[None, :] + (tmin[cols] * rays[:, cols]).T
+    ex_dir[rows_hit] = (rays[:, cols] / sp).T
+    ex_reach[rows_hit] = (tnext[cols] - tmin[cols]) * sp
     for i in np.flatnonzero(~facet):
         # Row i is redundant iff max R_i θ̃ over the other (alive) rows is ≤ r_i. The LP can
         # be off by a few 1e-7 on thin slabs, so a row is dropped only when the maximum is
@@ -1361,7 +1406,13 @@ def _minimal_rows(R, r, n, counter, rays):
         x, ok = _lp_min(Rn[alive], rn[alive], -Rn[i], n, counter)
         if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
             alive[i] = True
+            rise = Rn[i] @ (x - cc)
+            if ok and rise > slack[i] > 0:
+                ex_dir[i] = (x - cc) / rise
+                ex_pt[i] = cc + slack[i] * ex_dir[i]
+                ex_reach[i] = rise - slack[i]
     Rm, rm = Rn[alive], rn[alive]
+    exits = (ex_pt[alive], ex_dir[alive], ex_reach[alive])
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: ask HiGHS as well, keep the larger
         # (both are lower bounds up to their feasibility tolerances).
@@ -1369,7 +1420,7 @@ def _minimal_rows(R, r, n, counter, rays):
         cc2, rad2 = _chebyshev_highs(Rm, rm, n, box=False)
         if cc2 is not None and rad2 > rad:
             cc, rad = cc2, rad2
-    return Rm, rm, src[alive], cc, rad, _bbox(Rm, rm, n, counter)
+    return Rm, rm, src[alive], cc, rad, _bbox(Rm, rm, n, counter), exits
 
 
 def _bbox(R, r, n, counter):
