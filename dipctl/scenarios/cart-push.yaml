@@ -8,7 +8,7 @@
 name: cart-push
 description: >-
   Cart pushed to 0.3 m with both links at 5 deg: LQR leaves the track (0.55 m), the
-  cart-constrained MPC holds |cart| <= 0.5 m.
+  cart-constrained MPC and its explicit law hold |cart| <= 0.5 m.
 
 sample_time: 0.005           # s
 
@@ -23,16 +23,18 @@ mpc:
 
 regions:
   box: {cart: 0.5, theta1: 0.5, theta2: 0.5, cart_velocity: 2, theta1_rate: 5, theta2_rate: 5}
-  tolerance: 1.0e-6
+  tolerance: 1.0e-3         # 2,700 regions; ~20,000 slivers thinner than this are dropped
   outside: lqr
 
 simulation:
   duration: 6.0              # s
   initial_state: {cart: 0.3, theta1_deg: 5, theta2_deg: 5}
 
-controllers: [lqr, mpc]
+controllers: [lqr, mpc, empc]
 
 expectations:
   - lqr.cart_limit_held == false   # the point of the case: LQR leaves the track
   - mpc.cart_limit_held == true    # the constrained MPC keeps the cart on it
   - mpc.stabilized == true
+  - empc.cart_limit_held == true   # and so does its explicit law
+  - empc.stabilized == true
