@@ -201,8 +201,11 @@ def _resolve(item) -> Scenario:
 
 
 def default_scenarios() -> list[Path]:
-    """The packaged study cases ``paper-*.yaml``."""
-    return [p for p in packaged_scenarios() if p.name.startswith("paper-")]
+    """The packaged study cases ``paper-*.yaml``, then ``cart-push.yaml`` (beyond the study: the
+    cart bound that the study could not impose, holding the track where LQR leaves it)."""
+    found = packaged_scenarios()
+    return ([p for p in found if p.name.startswith("paper-")]
+            + [p for p in found if p.name == "cart-push.yaml"])
 
 
 def _setup_matplotlib():
