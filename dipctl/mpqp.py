@@ -10,8 +10,8 @@ The problem is
 with :math:`H \succ 0`. Its solution is continuous and piecewise affine over a partition of the
 feasible parameters into polyhedral *critical regions*, one per optimal active set.
 
-Algorithm (after Arnström and Axehill, 2024; our own implementation)
---------------------------------------------------------------------
+Algorithm (our own implementation; the normalised form after Arnström and Axehill, 2024)
+------------------------------------------------------------------------------------------
 1. **Normalise.** With :math:`H = LL^T` and :math:`v = L^Tz + L^{-1}(F\theta + c)` the problem
    becomes the least-distance problem :math:`\min \tfrac12\|v\|^2` s.t. :math:`Mv \le d + E\theta`
    (:math:`M = GL^{-T}`, :math:`d = W + GH^{-1}c`, :math:`E = S + GH^{-1}F`). The rows of
@@ -20,36 +20,45 @@ Algorithm (after Arnström and Axehill, 2024; our own implementation)
    these coordinates, where the study's problem (cond(H) ≈ 5e9) is well conditioned. Rows of
    :math:`M` that vanish are parameter-only constraints (kept in every region); duplicated rows
    are dropped (their copies are reported active whenever the kept row is).
-2. **Start.** One QP (daqp) at the box centre gives the first active set; if the centre is
+2. **Drop rows that are never active.** One LP per row in (θ, v) space decides whether the
+   row can be tight anywhere in the box together with all the others; a row that cannot is
+   slack at every feasible point (the feasible set is convex) and is removed before anything
+   else (2 of the 306 rows of the full both-constraints problem).
+3. **Start.** One QP (daqp) at the box centre gives the first active set; if the centre is
    infeasible, the Chebyshev centre of the feasible set in (θ, v) space is used. If no parameter
    in the box is feasible, the result has 0 regions (no error is raised).
-3. **Prune pairs.** For every constraint, and every pair, one small LP in (θ, v) decides
-   whether it can be active (together) anywhere in the box. Active sets with an impossible
-   pair are never generated.
-4. **Explore the graph of active sets** (bit masks in a visited map). For a candidate A:
-   if :math:`|A| > n_z` or the Cholesky factor of :math:`M_AM_A^T` has a diagonal below
-   ``_LICQ_TOL`` (LICQ fails), no region is computed but its subsets ``A \ {i}`` are queued: that
-   is how neighbours that differ by a swap (the normal case when :math:`|A| = n_z`) or across a
-   degenerate facet are reached. Otherwise the multipliers
+4. **Walk the partition by adjacency**, in rounds. A candidate active set A is evaluated once
+   (a bit mask in a visited map): LICQ (the Cholesky factor of :math:`M_AM_A^T` has no diagonal
+   below ``_LICQ_TOL``), then the multipliers
    :math:`\lambda_A(\tilde\theta) = -(M_AM_A^T)^{-1}(d_A + E_A\tilde\theta) \ge 0` and the
-   inactive slacks define the region, and ONE LP gives its Chebyshev radius ρ (negative when the
-   region is empty: then -ρ is the least uniform relaxation that makes it non-empty). ρ ≥ tol:
-   the region is **kept**; -1e-5 ≤ ρ < tol: it is thin or a lower-dimensional face of the
-   partition (not stored, but explored, so that neighbours differing by several constraints at
-   once are reached through it); ρ < -1e-5: empty. Kept and thin candidates queue their subsets
-   and their pair-compatible supersets (constraints whose slack is positive on the whole box
-   excepted); empty ones queue nothing. Rows whose multiplier or slack vanishes identically
-   (weakly active everywhere; several bases of one degenerate vertex) are decided by a
-   lexicographic perturbation, so that exactly one of several coinciding regions is kept.
+   inactive slacks define the region, and ONE always-feasible LP gives its Chebyshev radius ρ
+   (negative when the region is empty: then -ρ is the least uniform relaxation that makes it
+   non-empty). ρ ≥ tol: the region is **kept**; -1e-5 ≤ ρ < tol: **thin** (a sliver or a
+   lower-dimensional face; dropped and never explored from); below: empty. Most candidates of
+   the constrained problems are slivers, so a small LP over the rows tightest at a point where
+   the candidate is expected (the facet exit it was reached through) decides most of them: a
+   subset of the rows bounds the radius from above. Rows whose multiplier or slack vanishes
+   identically are decided by a lexicographic perturbation, so that exactly one of several
+   coinciding regions is kept.
+   A kept region is cleaned up at once (redundant rows removed, see 6), and across each facet
+   its neighbour is named without a solve: on λ_i = 0 the set A minus {i}; on slack_j = 0 the
+   set A ∪ {j}, or when that fails LICQ a swap (A ∪ {j}) minus {k} with α_k > 0 (the ratio test
+   of the multiplier segment; no such k: the facet bounds the feasible set). Those are the next
+   round's candidates, so the work follows the number of regions and their facets, not the
+   number of active-set combinations. A facet whose named neighbour is thin is crossed by a QP
+   at 4·tol beyond it (stepping over the sliver: on the full both-constraints problem this finds
+   58 of its 1681 regions); a facet whose named neighbours are all empty or fail LICQ (a
+   degenerate facet) by QPs at min(tol, ρ/2) and 4·tol beyond it. The points come free from
+   the facet certificates (6). Every evaluation is an independent task: large rounds run in
+   forked worker processes (``workers``), and the result does not depend on their number.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
-   contains, and restart the exploration from any active set not found yet (counted in
-   ``stats["repairs"]``).
-6. **Clean up** the kept regions only: rows already shown redundant by the exploration (their
-   neighbour across the would-be facet was empty) and rows that hold on the whole box are
-   dropped without an LP; rays from the Chebyshev centre certify some facets; every other row
-   gets one LP (max of its left-hand side over the other rows). Bounding boxes (2·nθ LPs) are
-   kept for the point-location tree. The law z(θ) is computed in the original coordinates by a
-   null-space KKT solve with iterative refinement (H⁻¹ is never formed).
+   contains, and restart the walk from any active set not seen yet (``stats["repairs"]``).
+6. **Clean-up** of each kept region: rows that hold on the whole box are dropped without an LP;
+   rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
+   through it); every other row gets one LP (max of its left-hand side over the other rows; the
+   maximiser gives the way out). Bounding boxes (2·nθ LPs) are kept for the point-location
+   tree. The law z(θ) is computed in the original coordinates by a null-space KKT solve with
+   iterative refinement (H⁻¹ is never formed).
 
 LPs are solved by daqp (a dual active-set solver in C, here in its proximal-point LP mode): a
 call costs ~50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's
@@ -160,8 +169,10 @@ class Partition:
         upper), original units, slightly padded; used by the point-location tree.
     stats : dict
         ``lps`` (feasibility/least-distance/LP solves), ``qps``, ``candidates`` (active sets
-        examined), ``pruned_pairs``, ``licq_failures``, ``thin`` (non-empty candidates thinner
-        than tol), ``repairs``, ``build_seconds``, and a few more.
+        examined), ``constraints_used`` (rows left after dropping the never-active ones),
+        ``licq_failures``, ``thin`` (non-empty candidates thinner than tol), ``empty``,
+        ``facet_steps`` (facets crossed by QPs), ``repairs``, ``workers``, ``build_seconds``,
+        and a few more.
     H, F, G, W, S, c : ndarray
         The problem, as given (for re-solving and verification).
     """
