@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
+from dipctl import mpqp
 from dipctl.mpqp import BuildLimitError, Partition, solve_mpqp
 from dipctl.regions import SearchTree, locate_all
 
@@ -90,7 +91,8 @@ def check_partition(part, n=1500, seed=0, err_tol=1e-6):
     assert np.all(deep[feas] <= 1), "a point lies deep inside two regions"
     count = (worst >= -part.tol).sum(axis=0)
     if part.n_regions >= 2:
-        interior = feas & (np.sort(worst, axis=0)[-2] < -1e-5)  # not near a second region
+        # not near a second region (nearer than tol counts as in it)
+        interior = feas & (np.sort(worst, axis=0)[-2] < -max(1e-5, part.tol))
         assert np.all(count[interior] == 1)
     ze = part.evaluate(th)
     err = np.nanmax(np.abs(ze[feas] - zr[feas])) if feas.any() else 0.0
@@ -426,6 +428,47 @@ def test_study_problem_with_cart_bounds_on_ten_steps():
     H, F, G, W, S, lo, hi = study_problem(Nu=3, cart_steps=10)
     part = solve_mpqp(H, F, G, W, S, lo, hi)
     assert part.n_regions > 100
+    check_partition(part, n=1500)
+
+
+def test_worker_processes_give_the_same_partition(monkeypatch):
+    # Every round's tasks are independent: run them in two forked workers (even the small
+    # rounds) and in-process, and get the same regions in the same order.
+    H, F, G, W, S, lo, hi = study_problem(Nu=3, cart_steps=5)
+    monkeypatch.setattr(mpqp._Pool, "MIN_BATCH", 2)
+    two = solve_mpqp(H, F, G, W, S, lo, hi, workers=2)
+    assert two.stats["workers"] == 2
+    one = solve_mpqp(H, F, G, W, S, lo, hi, workers=1)
+    assert one.stats["workers"] == 1
+    assert one.n_regions == two.n_regions > 40
+    np.testing.assert_array_equal(one.offsets, two.offsets)
+    np.testing.assert_array_equal(one.active, two.active)
+    np.testing.assert_allclose(one.A, two.A, rtol=0, atol=0)
+    np.testing.assert_allclose(one.law_F, two.law_F, rtol=0, atol=0)
+
+
+def test_never_active_rows_are_dropped_before_the_walk():
+    # z ≤ 100 can never be active for θ in the box (z* stays within ±2): one LP removes it and
+    # the partition is the one without it.
+    base = solve_mpqp(np.eye(2), -np.eye(2), np.eye(2), [1.0, 1.0], np.zeros((2, 2)),
+                      [-2, -2], [2, 2])
+    G = np.vstack([np.eye(2), [[1.0, 1.0]]])
+    part = solve_mpqp(np.eye(2), -np.eye(2), G, [1.0, 1.0, 100.0], np.zeros((3, 2)),
+                      [-2, -2], [2, 2])
+    assert part.stats["constraints"] == 3 and part.stats["constraints_used"] == 2
+    assert part.n_regions == base.n_regions == 4
+    assert not part.active[:, 2].any()
+    check_partition(part, n=500)
+
+
+def test_cart_bounds_on_twenty_steps_coarse_tolerance():
+    # The sliver-dominated case at the tolerance the constrained scenarios use: thousands of
+    # thin candidates are dropped, the kept regions still agree with the online QP and cover
+    # every feasible state sampled (within tol).
+    H, F, G, W, S, lo, hi = study_problem(Nu=3, cart_steps=20)
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3)
+    assert part.stats["thin"] > 5 * part.n_regions > 500
+    assert part.stats["facet_steps"] > 0
     check_partition(part, n=1500)
 
 
