@@ -139,8 +139,8 @@ class ExplicitMPC:
     """Controller ``empc``: the explicit law, with the scenario's fallback outside its partition.
 
     Outside the partition the controller uses ``fallback``: ``lqr`` (u = -Kx; the actuator
-    saturates it), ``mpc`` (the online QP), ``nearest`` (the law of the region whose Chebyshev
-    centre is nearest in the scaled box) or ``soft`` (the explicit law of the same problem with
+    saturates it), ``mpc`` (the online QP), ``nearest`` (the law of the nearest region: the one
+    whose most violated facet is violated least, in the scaled box) or ``soft`` (the explicit law of the same problem with
     the cart bound softened, ``soft_law``; where that is undefined too, LQR). Each such step is
     counted in ``outside_partition_steps``.
     """
@@ -169,10 +169,13 @@ class ExplicitMPC:
             if not np.isnan(u[0]):
                 return u
         if self.fallback == "nearest":
+            # The region whose most violated facet is violated least (scaled slacks: the
+            # distance to the region in the scaled box, for a state beyond one facet). The law
+            # is continuous, so in a dropped sliver next to it the error is about its slope
+            # times that distance.
             p = self.law.partition
-            hw = 0.5 * (p.upper - p.lower)
-            d = np.abs((p.chebyshev_centre - x) / hw).max(axis=1)
-            i = int(np.argmin(d))
+            worst = np.minimum.reduceat(p.b - p.A @ x, p.offsets[:-1])
+            i = int(np.argmax(worst))
             return (p.law_F[i] @ x + p.law_g[i])[:1]
         return -(self.law.problem.lqr.K @ x)
 

@@ -228,6 +228,25 @@ def test_empc_mpc_fallback_solves_online(case1):
     assert ctrl.outside_partition_steps == 1
 
 
+def test_empc_nearest_fallback_continues_the_adjacent_region(case1):
+    # Just beyond the box face θ1-rate = 5 rad/s, the nearest region is the one containing the
+    # state's projection on that face, and the law continues there (it is affine in it).
+    sc, law, solver = case1
+    ctrl = ExplicitMPC(law=law, fallback="nearest")
+    on_face = 0.2 * sc.box_bounds()[1]
+    on_face[4] = sc.box_bounds()[1][4]
+    out = on_face.copy()
+    out[4] += 0.01
+    assert law.locate(out) == -1
+    i = law.locate(on_face)
+    p = law.partition
+    u = ctrl.evaluate(out)
+    assert u[0] == pytest.approx((p.law_F[i] @ out + p.law_g[i])[0], abs=1e-12)
+    assert ctrl.outside_partition_steps == 1
+    # ... which is close to the online QP there (continuity), unlike a distant region's law.
+    assert abs(u[0] - solver.solve(out).z[0]) < 0.05
+
+
 def test_empc_closed_loop_counts_outside_steps(cache_dir):
     sc = variant({"name": "outside", "simulation.duration": 0.3,
                   "simulation.initial_state": {"cart_velocity": 2.6, "theta1_deg": 2}})
