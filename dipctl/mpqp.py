@@ -413,27 +413,13 @@ _EYE = {n: np.eye(n) for n in range(1, 64)}
 _ZEROS = {n: np.zeros(n) for n in range(1, 64)}
 
 
-def _chebyshev_highs(R, r, n, box):
-    """Chebyshev ball of {R θ̃ ≤ r} (∩ box) by HiGHS: (centre, radius). Fallback only."""
-    from scipy.optimize import linprog
-
-    if box:
-        R = np.vstack([R, np.eye(n), -np.eye(n)])
-        r = np.concatenate([r, np.ones(2 * n)])
+def _chebyshev_highs(R, r, n):
+    """Chebyshev ball of {R θ̃ ≤ r} (bounded) by HiGHS: (centre, radius). Second opinions only."""
     nr = np.linalg.norm(R, axis=1)
-    cost = np.zeros(n + 1)
-    cost[-1] = -1.0
-    res = linprog(
-        cost,
-        A_ub=np.hstack([R, nr[:, None]]),
-        b_ub=r,
-        bounds=[(None, None)] * (n + 1),
-        method="highs",
-        options=_HIGHS_OPTIONS,
-    )
-    if res.status != 0:
+    y = _highs_max_last(np.hstack([R, nr[:, None]]), r)
+    if y is None:
         return None, -np.inf
-    return res.x[:n], float(res.x[n])
+    return y[:n], float(y[n])
 
 
 _BUF = {"low": np.full(0, -_INF), "sense": np.zeros(0, dtype=np.int32)}
@@ -1428,7 +1414,7 @@ def _minimal_rows(R, r, n, counter, rays):
         # daqp's LP can be off by a few 1e-7 on thin slabs: ask HiGHS as well, keep the larger
         # (both are lower bounds up to their feasibility tolerances).
         counter.lps += 1
-        cc2, rad2 = _chebyshev_highs(Rm, rm, n, box=False)
+        cc2, rad2 = _chebyshev_highs(Rm, rm, n)
         if cc2 is not None and rad2 > rad:
             cc, rad = cc2, rad2
     return Rm, rm, src[alive], cc, rad, _bbox(Rm, rm, n, counter), exits
