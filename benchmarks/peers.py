@@ -8,8 +8,8 @@ locates and the largest |u0 error| there.
 Problems (``dipctl.design.mpc_problem`` of scenarios made with ``parse_scenario``):
 the study's (N = 150, Nu = 3, hold, |u| <= 12, box |cart| <= 0.5, |theta| <= 0.5,
 |rates| <= 2, 5, 5); Nu = 5; Nu = 8; the cart bound |cart_k| <= 0.5 on the first 20 steps.
-``--both`` adds the cart bound on every step (the both-constraints problem; tens of thousands of
-regions: it takes long and is off by default).
+``--both`` adds the cart bound on every step (the both-constraints problem: PPOPT does not
+finish it, so it takes the whole timeout per algorithm; off by default).
 
 Peers: PPOPT (``pip install -e '.[bench]'``; skipped, saying so, when not installed) with its
 DAQP sub-solver given explicitly (it otherwise defaults to Gurobi, which needs a licence),
@@ -38,14 +38,17 @@ import time
 
 import numpy as np
 
+#: key: (title, scenario YAML, dipctl's thinness tolerance). The input-bound problems use 1e-9,
+#: where dipctl keeps every region (19 / 53 / 135, PPOPT combinatorial's counts); the cart-bound
+#: ones are sliver-dominated, and their tolerance is the one the shipped scenarios use (1e-3).
 PROBLEMS = {
-    "study": ("study (N=150, Nu=3, |u|<=12)", "name: study\n"),
-    "nu5": ("Nu = 5", "name: nu5\nmpc: {control_horizon: 5}\n"),
-    "nu8": ("Nu = 8", "name: nu8\nmpc: {control_horizon: 8}\n"),
+    "study": ("study (N=150, Nu=3, |u|<=12)", "name: study\n", 1e-9),
+    "nu5": ("Nu = 5", "name: nu5\nmpc: {control_horizon: 5}\n", 1e-9),
+    "nu8": ("Nu = 8", "name: nu8\nmpc: {control_horizon: 8}\n", 1e-9),
     "cart20": ("cart bound on steps 1..20",
-               "name: cart20\nmpc: {cart_bounds: [-0.5, 0.5], cart_bound_steps: 20}\n"),
+               "name: cart20\nmpc: {cart_bounds: [-0.5, 0.5], cart_bound_steps: 20}\n", 1e-3),
     "both": ("cart bound on every step (both constraints)",
-             "name: both\nmpc: {cart_bounds: [-0.5, 0.5]}\n"),
+             "name: both\nmpc: {cart_bounds: [-0.5, 0.5]}\n", 1e-3),
 }
 PPOPT_ALGORITHMS = ("combinatorial", "combinatorial_graph", "graph", "geometric")
 
@@ -147,7 +150,7 @@ def run_dipctl(key, repeats):
         for _ in range(repeats):
             t0 = time.perf_counter()
             part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
-                              problem.lower, problem.upper, problem.c, tol=1e-6)
+                              problem.lower, problem.upper, problem.c, tol=PROBLEMS[key][2])
             times.append(time.perf_counter() - t0)
     X, u_ref = reference_states(problem)
     share, err = check(FastLaw.from_partition(part).u0, X, u_ref)
@@ -189,7 +192,7 @@ def main(argv=None):
                 rows.append((f"PPOPT {alg}", run_ppopt(key, alg, args.repeats,
                                                                args.timeout)))
         print(f"\n## {PROBLEMS[key][0]} (box |cart|<=0.5, |theta|<=0.5, |rates|<=2,5,5; "
-              f"dipctl tol 1e-6)")
+              f"dipctl tol {PROBLEMS[key][2]:g}, {ours['thin']} thinner candidates dropped)")
         print(f"| {'method':32s} | {'regions':>7s} | {'build s (median)':>16s} | "
               f"{'ratio peer/dipctl':>17s} | {'located':>7s} | max abs u0 err")
         print(f"|{'-' * 34}|{'-' * 9}|{'-' * 18}|{'-' * 19}|{'-' * 9}|---------------")
