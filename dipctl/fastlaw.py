@@ -2,35 +2,53 @@
 
 :meth:`Partition.evaluate` is general (any number of states, the full optimiser z) and costs
 about 100 µs for one state, most of it numpy call overhead. :class:`FastLaw` precomputes
-everything so that one state costs a handful of numpy calls and no allocation:
+everything so that one state costs a handful of numpy calls and no allocation.
 
-1. **Packed block.** The rows of a set of regions are padded to ``P`` rows per region (``P`` a
+**The rules.** A state is *really* inside a region when every slack ``b - A θ >= -1e-12``
+(:func:`dipctl.regions.choose_region`); the answer is the *lowest* index of a region really
+containing θ (the tie rule of :meth:`Partition.locate` on shared facets); when no region does,
+the region with the largest smallest slack if that is at least ``-tol``; else none (NaN, -1).
+Every path below gives that answer exactly, up to floating-point rounding of the dot products.
+
+**Small partitions** (at most ``single_block_rows`` padded rows, e.g. the study's 19 regions):
+
+1. *Packed block.* The rows of the regions are padded to ``P`` rows per region (``P`` a
    multiple of 8; padding rows are ``0 · θ ≤ +inf``), and the u0 rows of the regions' laws are
    appended: one matrix ``M`` of shape ``(k·P + k, ntheta)``. One ``M @ x`` gives every row's
    ``A θ`` *and* every region's ``F_0 θ``.
-2. **Violations as machine words.** ``A θ > b + 1e-12`` (a state is *really* inside a region
-   when every slack ``b - A θ >= -1e-12``, as in :func:`dipctl.regions.choose_region`) is
-   written into a bool buffer; viewed as ``uint64``, each region is ``P / 8`` words, all zero
-   exactly when the region contains θ. OR-ing a region's words and taking ``argmin`` gives the
-   *lowest* index of a region containing θ (``argmin`` returns the first minimum) -- the tie
-   rule of :meth:`Partition.locate`. When no region really contains θ, the rare second rule of
-   ``choose_region`` applies (the region with the largest smallest slack, if that is at least
-   ``-tol``), computed exactly.
-3. **Large partitions.** The partition's own k-d tree (:meth:`Partition.search_tree`) is walked
-   in plain Python (a few list look-ups per level) to one leaf, which holds its own packed
-   block of candidate regions (ascending, so the lowest index still wins).
+2. *Violations as machine words.* ``A θ > b + 1e-12`` is written into a bool buffer; viewed
+   as ``uint64``, each region is ``P / 8`` words, all zero exactly when the region contains
+   θ; ``argmin`` over the OR-ed words gives the lowest such region (``argmin`` returns the
+   first minimum). When none really contains θ, the second rule is computed exactly.
+3. *Batches* (:class:`_SmallBatch`): the regions most likely to hold a state are tried first,
+   a few per matrix product, in float32 with a bound on its rounding; a state surely deep
+   inside one of them is settled there, which is exact because a region is tried only when
+   no lower region can reach into it (:func:`dipctl.regions.certify_disjoint`). The few
+   states left go through the block's exact search.
 
-The answer equals ``Partition.locate`` / ``Partition.evaluate(θ)[0]`` (same rows, same rules;
-NaN outside every region) up to floating-point rounding of the dot products.
+**Large partitions** use the partition's :class:`dipctl.regions.HyperplaneTree` (oblique
+splits along facet normals, then per-leaf interval filters that leave ~2 candidate regions of
+hundreds):
 
-The single-state method :meth:`FastLaw.u0` writes into buffers owned by the object, so one
-``FastLaw`` must not be used from several threads at once (make one per thread with
-:meth:`FastLaw.from_partition`).
+4. *One state*: ``y = D x`` (one matvec), a plain-Python walk (list look-ups), the leaf's
+   filters by ``bisect`` on plain lists with the masks as Python ints, then the surviving
+   regions in ascending order, each checked with one matvec of its own rows (and its u0 row),
+   the first that really contains x wins; if none, the second rule over the survivors (which
+   include every region within tol).
+5. *Batches* (:class:`_TreeBatch`): the same, vectorised: the walk level by level for all
+   states, per leaf an ordered first pass (as in 3.) and the filters by grid look-up, then the
+   surviving (state, region) pairs checked region by region in float32 with the rounding
+   bound (float64 where undecided).
+
+The single-state methods write into buffers owned by the object, so one ``FastLaw`` must not
+be used from several threads at once (make one per thread with :meth:`FastLaw.from_partition`;
+the tree is built once per partition and shared).
 """
 
 from __future__ import annotations
 
 import math
+from bisect import bisect_right as _bisect
 
 import numpy as np
 
@@ -48,11 +66,32 @@ _SINGLE_BLOCK_ROWS = 1024
 _TIE = getattr(_regions, "_TIE", 1e-12)
 #: States per chunk in the batched evaluation: about this many row values at once (a few MB).
 _BATCH_ENTRIES = 600_000
-#: Blocks with more padded rows than this search one state in two stages (8 rows per region
-#: first, then the survivors' other rows).
-_TWO_STAGE_ROWS = 4096
-#: Largest memory (bytes, estimated) for the tree leaves' packed copies of their regions' rows.
-_MAX_TREE_BYTES = 64_000_000
+#: States per chunk in the batched tree path (bounds the memory).
+_BATCH_STATES = 200_000
+#: States per chunk in the batched search of small partitions (arrays stay in cache).
+_SMALL_CHUNK = 16_384
+#: Relative bound (twice float32's worst case) used for the float32 passes.
+_F32_EPS = 1e-6
+#: "Deep inside" a region (ordered search): every slack above this (scaled units) beyond _TIE.
+_DEEP = 1e-6
+#: Random states (uniform in the box) that rank the regions by how often they hold a state.
+_SAMPLES = 20_000
+
+
+def _face_rows(p):
+    """Rows that hold at every state inside the box, exactly: (total_rows,) bool.
+
+    A row with a single nonzero entry ``a_j`` whose threshold lies beyond the box face
+    (``a_j > 0`` and ``bt >= a_j * upper_j``, or ``a_j < 0`` and ``bt >= a_j * lower_j``,
+    ``bt = b + 1e-12``) holds in IEEE arithmetic (``a_j * x_j <= a_j * upper_j``): the box
+    faces, about half of the study's rows.
+    """
+    A, bt = p.A, p.b + _TIE
+    nnz = (A != 0).sum(axis=1)
+    j = np.argmax(A != 0, axis=1)
+    aj = A[np.arange(len(A)), j]
+    lower, upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
+    return (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j])) | ((aj < 0) & (bt >= aj * lower[j])))
 
 
 class _Block:
@@ -116,10 +155,7 @@ class _Block:
         self.rows = self.buf[: k * P]
         self.laws = self.buf[k * P :]  # u0 law values F0 x of every region, after first()
         self.laws_full = self.laws
-        self.two_stage = k * P > _TWO_STAGE_ROWS
-        if self.two_stage:
-            self._init_two_stage(p, ids, law_F0)
-        self.fast_box = (not self.two_stage) and self.W2 == 1 and 2 * nth <= 16
+        self.fast_box = self.W2 == 1 and 2 * nth <= 16
         if self.fast_box:
             self._init_fast_box(p, law_F0, ids)
         self.viol = np.empty(k * P, dtype=bool)
@@ -127,40 +163,6 @@ class _Block:
         self.words = words
         self.word_cols = [words[:, w] for w in range(self.W)]
         self.ored = np.empty(k, dtype=np.uint64)
-
-    def _init_two_stage(self, p, ids, law_F0):
-        """Stage 1 of the one-state search in big blocks: each region's 8 rows most often
-        violated at random states in the box (one word per region), and the u0 laws."""
-        k, nth = len(ids), p.ntheta
-        rng = np.random.default_rng(0)
-        Xs = rng.uniform(p.lower, p.upper, (256, nth))
-        M1 = np.zeros((k * 8 + k, nth))
-        bt1 = np.full(k * 8, np.inf)
-        for i, r in enumerate(ids):
-            a, e = int(p.offsets[r]), int(p.offsets[r + 1])
-            hits = (Xs @ p.A[a:e].T > p.b[a:e]).sum(axis=0)
-            top = a + np.argsort(-hits, kind="stable")[:8]
-            M1[i * 8 : i * 8 + len(top)] = p.A[top]
-            bt1[i * 8 : i * 8 + len(top)] = p.b[top] + _TIE
-        M1[k * 8 :] = law_F0[ids]
-        self.M1, self.bt1 = M1, bt1
-        self.buf1 = np.empty(k * 8 + k)
-        self.rows1 = self.buf1[: k * 8]
-        self.laws = self.buf1[k * 8 :]
-        self.viol1 = np.empty(k * 8, dtype=bool)
-        self.words1 = self.viol1.view(np.uint64)
-        self.btl = self.b_loc + _TIE
-        self.off_list = self.off_loc.tolist()
-
-    def _first_two_stage(self, x):
-        np.dot(self.M1, x, out=self.buf1)
-        np.greater(self.rows1, self.bt1, out=self.viol1)
-        A, btl, off = self.A_loc, self.btl, self.off_list
-        for j in np.flatnonzero(self.words1 == 0).tolist():  # survivors, ascending
-            a, e = off[j], off[j + 1]
-            if not (A[a:e] @ x > btl[a:e]).any():
-                return j
-        return self._nearest(x)
 
     def _init_fast_box(self, p, law_F0, ids):
         """One-state search for states in the box: the non-face rows (8 per region, one word),
@@ -186,8 +188,6 @@ class _Block:
 
     def first(self, x):
         """Position in the block of the first region containing x, or -1 (fills ``laws``)."""
-        if self.two_stage:
-            return self._first_two_stage(x)
         if self.fast_box:
             np.dot(self.Mb, x, out=self.bufb)
             np.greater(self.rowsb, self.btb, out=self.violb)
@@ -224,23 +224,13 @@ class _Block:
     def _init_reduced(self, p, ids):
         """Rows for the batched float32 pass over states inside the parameter box.
 
-        A row with a single nonzero entry ``a_j`` whose threshold lies beyond the box face
-        (``a_j > 0`` and ``bt >= a_j * upper_j``, or ``a_j < 0`` and ``bt >= a_j * lower_j``)
-        holds at every state inside the box, exactly (``a_j * x_j <= a_j * upper_j`` in IEEE
-        arithmetic). Such rows (the box faces, about half of the study's rows) are left out of
-        the float32 pass, which is only used for states inside the box.
+        The rows that hold on the whole box (:func:`_face_rows`) are left out of the float32
+        pass, which is only used for states inside the box.
         """
         k, nth = len(ids), p.ntheta
-        keep_rows = []
-        for r in ids:
-            a, e = int(p.offsets[r]), int(p.offsets[r + 1])
-            A, bt = p.A[a:e], p.b[a:e] + _TIE
-            nnz = (A != 0).sum(axis=1)
-            j = np.argmax(A != 0, axis=1)
-            aj = A[np.arange(e - a), j]
-            face = (nnz == 1) & (((aj > 0) & (bt >= aj * p.upper[j]))
-                                 | ((aj < 0) & (bt >= aj * p.lower[j])))
-            keep_rows.append(np.arange(a, e)[~face])
+        keep = ~_face_rows(p)
+        keep_rows = [np.arange(a, e)[keep[a:e]]
+                     for a, e in zip(p.offsets[ids], p.offsets[ids + 1], strict=True)]
         P2 = 8 * max(1, math.ceil(max((len(x) for x in keep_rows), default=1) / 8))
         A2 = np.zeros((k * P2, nth))
         bt2 = np.full(k * P2, np.inf)
@@ -350,6 +340,28 @@ class _Block:
         return j, u
 
 
+def partition_tree(partition, **options) -> _regions.HyperplaneTree:
+    """The :class:`~dipctl.regions.HyperplaneTree` of a partition, built on first use and kept
+    in the partition's own cache (building costs ~1 s per 1000 regions; the tree depends on
+    nothing but the partition). ``options`` (keyword arguments of
+    :meth:`HyperplaneTree.build`) give a fresh tree, not cached."""
+    p = partition
+    cache = getattr(p, "_cache", None)
+    if not options and cache is not None and "hyperplane_tree" in cache:
+        return cache["hyperplane_tree"]
+    tree = _regions.HyperplaneTree.build(p.A, p.b, p.offsets, p.lower, p.upper,
+                                         p.chebyshev_centre, p.tol, **options)
+    if not options and cache is not None:
+        cache["hyperplane_tree"] = tree
+    return tree
+
+
+#: Set bits of a byte: their number, and their positions (padded with 0).
+_POPCOUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
+_BITPOS = np.array([[j for j in range(8) if v >> j & 1] + [0] * (8 - bin(v).count("1"))
+                    for v in range(256)], dtype=np.int64)
+
+
 class FastLaw:
     """u0(x) of an explicit law, for one state or a batch, as fast as numpy allows.
 
@@ -361,15 +373,11 @@ class FastLaw:
     n_regions, ntheta : int
     tol : float
     uses_tree : bool
-        True when the partition is large enough for the k-d tree.
+        True when the partition is large enough for the search tree
+        (:class:`dipctl.regions.HyperplaneTree`).
     """
 
-    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS,
-                 max_tree_bytes=_MAX_TREE_BYTES):
-        self._setup(partition, single_block_rows, max_tree_bytes)
-        self._bind_fast_box()
-
-    def _setup(self, partition, single_block_rows, max_tree_bytes):
+    def __init__(self, partition, *, single_block_rows=_SINGLE_BLOCK_ROWS, tree_options=None):
         p = partition
         self.n_regions = int(p.n_regions)
         self.ntheta = int(p.ntheta)
@@ -378,55 +386,75 @@ class FastLaw:
         law_g0 = np.ascontiguousarray(p.law_g[:, 0], dtype=float).reshape(-1)
         self._law_F0, self._law_g0 = law_F0, law_g0
         self._nan = float("nan")
+        self._partition = p
+        self._batch = None
         self.uses_tree = False
         self._blocks: list[_Block] = []
+        self._fb = None
         if self.n_regions == 0:
             return
         counts = np.diff(p.offsets)
         padded = int(self.n_regions * 8 * math.ceil(counts.max() / 8))
-        tree = p.search_tree() if padded > single_block_rows else None
-        if tree is not None:
-            # The tree's leaves each get their own packed copy of their candidates' rows: on
-            # partitions of long thin regions (the cart-bounded problems) nearly every region
-            # is listed in every leaf and the copies would take gigabytes. Then one block over
-            # all regions is used instead (its exact path is Partition.locate itself, so the
-            # answers stay those of the tree).
-            leaves = np.flatnonzero(tree.split_dim < 0)
-            packed = 0
-            for node in leaves:
-                cand = tree.items[tree.leaf_start[node] : tree.leaf_stop[node]]
-                if len(cand):
-                    packed += len(cand) * 8 * math.ceil(int(counts[cand].max()) / 8)
-            if packed * self.ntheta * 8 * 3 > max_tree_bytes:
-                tree = None
-        if tree is None:
+        if padded <= single_block_rows:
             exact = p.locate if self.n_regions >= p.TREE_MIN_REGIONS else None
             self._blocks = [_Block(p, np.arange(self.n_regions), law_F0, law_g0, exact)]
-            return
-        # Large partition: the partition's own k-d tree over the bounding boxes, so that every
-        # state is checked against the same candidate regions as in Partition.locate.
+            self._bind_fast_box()
+        else:
+            self._setup_tree(p, partition_tree(p, **(tree_options or {})))
+
+    def _bind_fast_box(self):
+        """The single block's in-box search data as one tuple (None if it has none)."""
+        b = self._blocks[0]
+        if b.fast_box:
+            self._fb = (b.Mb, b.bufb, b.rowsb, b.btb, b.violb, b.wordsb, b.k, b.regw, b.lawsb,
+                        b.g)
+
+    def _setup_tree(self, p, tree):
+        """Plain-Python copies of the tree for the one-state walk, and per-region checks."""
         self.uses_tree = True
         self._tree = tree
+        self._A, self._b = p.A, p.b
+        self._tree_lower, self._tree_upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
+        self._offsets = np.asarray(p.offsets, dtype=np.int64)
+        self._D = np.ascontiguousarray(tree.directions)
         # Plain lists: a Python walk indexes lists much faster than numpy arrays.
         self._dim = tree.split_dim.tolist()
         self._val = tree.split_val.tolist()
         self._left = tree.left.tolist()
         self._right = tree.right.tolist()
-        block_of = [-1] * len(self._dim)
+        self._leaf_of = tree.leaf_index.tolist()
+        # Each leaf: its regions, a mask with one bit per region, and its filters as
+        # (direction, breakpoints, masks) with the masks as Python ints (any width; & is fast).
+        self._lists, self._full, self._filters = [], [], []
+        nf = tree.n_filter
         for node in np.flatnonzero(tree.split_dim < 0):
-            cand = tree.items[tree.leaf_start[node] : tree.leaf_stop[node]]
-            if len(cand):
-                block_of[int(node)] = len(self._blocks)
-                self._blocks.append(_Block(p, np.sort(cand), law_F0, law_g0))
-        self._block_of = block_of
-
-    def _bind_fast_box(self):
-        """The single block's in-box search data as one tuple (None if it has none)."""
-        self._fb = None
-        if not self.uses_tree and len(self._blocks) == 1 and self._blocks[0].fast_box:
-            b = self._blocks[0]
-            self._fb = (b.Mb, b.bufb, b.rowsb, b.btb, b.violb, b.wordsb, b.k, b.regw, b.lawsb,
-                        b.g)
+            li = int(tree.leaf_index[node])
+            lst = tree.items[tree.leaf_start[node] : tree.leaf_stop[node]].tolist()
+            W = int(tree.filter_words[li])
+            filt = []
+            for slot in range(nf):
+                d = int(tree.filter_dims[li, slot])
+                if d < 0:
+                    break
+                f = li * nf + slot
+                pts = tree.filter_points[tree.filter_start[f] : tree.filter_start[f + 1]]
+                words = tree.masks[tree.mask_start[f] : tree.mask_start[f + 1]].reshape(-1, W)
+                ints = [int.from_bytes(w.astype("<u8").tobytes(), "little") for w in words]
+                filt.append((d, pts.tolist(), ints))
+            self._lists.append(lst)
+            self._full.append((1 << len(lst)) - 1)
+            self._filters.append(filt)
+        # Each region's rows and u0 law row in one matrix (one matvec checks it and gives
+        # F0 x), with its own buffers.
+        self._reg = []
+        off = self._offsets
+        for r in range(self.n_regions):
+            a, e = int(off[r]), int(off[r + 1])
+            M = np.vstack([p.A[a:e], self._law_F0[r][None]])
+            buf = np.empty(e - a + 1)
+            self._reg.append((M, p.b[a:e] + _TIE, buf, buf[: e - a],
+                              np.empty(e - a, dtype=bool), float(self._law_g0[r]),
+                              bytes(e - a)))
 
     @classmethod
     def from_partition(cls, partition, **kwargs) -> FastLaw:
@@ -434,17 +462,57 @@ class FastLaw:
         return cls(partition, **kwargs)
 
     # -- one state ---------------------------------------------------------------------------
-    def _leaf_block(self, x):
-        """The block of the tree leaf containing x (None if that leaf lists no region)."""
-        xs = x.tolist() if isinstance(x, np.ndarray) else list(x)
+    def _survivors(self, y):
+        """Leaf's region list and the filter mask (an int, bit j: list[j]) of a state's y."""
         dim, val, left, right = self._dim, self._val, self._left, self._right
         node = 0
         d = dim[0]
         while d >= 0:
-            node = left[node] if xs[d] <= val[node] else right[node]
+            node = left[node] if y[d] <= val[node] else right[node]
             d = dim[node]
-        b = self._block_of[node]
-        return None if b < 0 else self._blocks[b]
+        li = self._leaf_of[node]
+        m = self._full[li]
+        for d, pts, masks in self._filters[li]:
+            m &= masks[_bisect(pts, y[d])]
+            if not m & (m - 1):  # at most one survivor left
+                break
+        return self._lists[li], m
+
+    def _tree_exact(self, x, y):
+        """Region at one state by both rules of choose_region over the surviving regions
+        (which include every region within tol of x): the rare path, when none of them
+        really contains x. -1 if none is within tol."""
+        lst, m = self._survivors(y)
+        ids = [lst[j] for j in range(m.bit_length()) if m >> j & 1]
+        if not ids:
+            return -1
+        off, A, b = self._offsets, self._A, self._b
+        with np.errstate(all="ignore"):
+            worst = [float((b[off[r] : off[r + 1]] - A[off[r] : off[r + 1]] @ x).min())
+                     for r in ids]
+        return int(_regions.choose_from_pairs(np.zeros(len(ids), dtype=np.int64),
+                                              np.array(ids, dtype=np.int64),
+                                              np.array(worst), 1, self.tol)[0])
+
+    def _u0_tree(self, x):
+        y = _dot(self._D, x).tolist()
+        lst, m = self._survivors(y)
+        reg = self._reg
+        while m:
+            low = m & -m
+            M, bt, buf, rows, viol, g, clear = reg[lst[low.bit_length() - 1]]
+            _dot(M, x, buf)
+            _greater(rows, bt, viol)
+            if viol.tobytes() == clear:  # no row violated (faster than viol.any())
+                u = float(buf[-1]) + g
+                return u if u - u == 0 else self._nan  # (inf or NaN in x)
+            m ^= low
+        if not math.isfinite(sum(y)):
+            return self._nan
+        r = self._tree_exact(x, y)
+        if r < 0:
+            return self._nan
+        return float(self._law_F0[r] @ x) + self._reg[r][5]
 
     def u0(self, x) -> float:
         """First move u0 at one state; NaN outside every region.
@@ -470,13 +538,10 @@ class FastLaw:
                 if not regw[j]:
                     return float(lawsb[j]) + g[j]
         if self.uses_tree:
-            blk = self._leaf_block(x)
-            if blk is None:
-                return self._nan
-        elif self._blocks:
-            blk = self._blocks[0]
-        else:
+            return self._u0_tree(x)
+        if not self._blocks:
             return self._nan
+        blk = self._blocks[0]
         j = blk.first(x)
         if j < 0:
             return self._nan
@@ -484,14 +549,26 @@ class FastLaw:
 
     def locate(self, x) -> int:
         """Region index at one state (lowest on shared facets), -1 outside."""
-        if self.uses_tree:
-            blk = self._leaf_block(x)
-        else:
-            blk = self._blocks[0] if self._blocks else None
-        if blk is None or not np.isfinite(x).all():
+        if not self._blocks and not self.uses_tree:
             return -1
-        j = blk.first(x)
-        return -1 if j < 0 else blk.id_list[j]
+        if not np.isfinite(x).all():
+            return -1
+        if not self.uses_tree:
+            blk = self._blocks[0]
+            j = blk.first(x)
+            return -1 if j < 0 else blk.id_list[j]
+        y = _dot(self._D, x).tolist()
+        lst, m = self._survivors(y)
+        while m:
+            low = m & -m
+            r = lst[low.bit_length() - 1]
+            M, bt, buf, rows, viol, _, clear = self._reg[r]
+            _dot(M, x, buf)
+            _greater(rows, bt, viol)
+            if viol.tobytes() == clear:
+                return r
+            m ^= low
+        return self._tree_exact(x, y)
 
     # -- many states ---------------------------------------------------------------------------
     def locate_u0_batch(self, X):
@@ -514,34 +591,38 @@ class FastLaw:
         n = X.shape[0]
         idx = np.full(n, -1, dtype=np.int64)
         u = np.full(n, np.nan)
-        if not self._blocks or n == 0:
+        if n == 0 or not (self._blocks or self.uses_tree):
             return idx, u
+        batch = self._batch_search()
         if not self.uses_tree:
-            blk = self._blocks[0]
-            step = max(16, _BATCH_ENTRIES // blk.nrows)
-            for s in range(0, n, step):
-                j, uu = blk.first_batch(X[s : s + step])
-                ok = j >= 0
-                idx[s : s + step] = np.where(ok, blk.ids[np.maximum(j, 0)], -1)
-                u[s : s + step] = uu
+            for s in range(0, n, batch.chunk):
+                idx[s : s + batch.chunk], u[s : s + batch.chunk] = batch.locate_u0(
+                    X[s : s + batch.chunk])
             return idx, u
-        # Tree: descend vectorised, then evaluate each leaf's points with its block.
-        leaf = self._tree.leaves(X)
-        order = np.argsort(leaf, kind="stable")
-        sorted_leaf = leaf[order]
-        cuts = np.flatnonzero(np.diff(sorted_leaf)) + 1
-        for group in np.split(order, cuts):
-            b = self._block_of[int(leaf[group[0]])]
-            if b < 0:
-                continue
-            blk = self._blocks[b]
-            step = max(16, _BATCH_ENTRIES // blk.nrows)
-            for s in range(0, len(group), step):
-                g = group[s : s + step]
-                j, uu = blk.first_batch(X[g])
-                idx[g] = np.where(j >= 0, blk.ids[np.maximum(j, 0)], -1)
-                u[g] = uu
+        for s in range(0, n, batch.chunk):
+            Xc = X[s : s + batch.chunk]
+            with np.errstate(all="ignore"):  # (the grid look-ups need finite states)
+                finite = np.isfinite(Xc).all(axis=1)
+            if not finite.all():
+                Xc = np.where(finite[:, None], Xc, 0.0)
+            idx[s : s + len(Xc)] = np.where(finite, batch.locate(Xc), -1)
+        ok = idx >= 0
+        jj = np.maximum(idx, 0)
+        # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
+        with np.errstate(all="ignore"):
+            u = np.einsum("ij,ij->i", X, self._law_F0[jj]) + self._law_g0[jj]
+        u[~ok] = np.nan
         return idx, u
+
+    def _batch_search(self):
+        """The batched search (built on first use: it samples the partition and certifies
+        pairs of regions, which one-state use does not need)."""
+        if self._batch is None:
+            if self.uses_tree:
+                self._batch = _TreeBatch(self._partition, self._tree)
+            else:
+                self._batch = _SmallBatch(self._partition, self._blocks[0])
+        return self._batch
 
     def u0_batch(self, X) -> np.ndarray:
         """u0 at every state: ``X`` of shape (n, ntheta) -> shape (n,), NaN outside."""
@@ -554,6 +635,415 @@ class FastLaw:
     @property
     def stats(self) -> dict:
         """Sizes of the precomputed data (for reports)."""
+        if self.uses_tree:
+            t = self._tree
+            return {"regions": self.n_regions, "tree": True, "directions": len(t.directions),
+                    "leaves": int(t.stats["leaves"]), "depth": int(t.stats["depth"]),
+                    "listed": int(t.stats["items"]), "filter_bytes": int(t.stats["filter_bytes"]),
+                    "build_seconds": float(t.stats["build_seconds"])}
         rows = sum(b.M.shape[0] for b in self._blocks)
-        return {"regions": self.n_regions, "tree": self.uses_tree, "blocks": len(self._blocks),
+        return {"regions": self.n_regions, "tree": False, "blocks": len(self._blocks),
                 "packed_rows": rows, "bytes": int(sum(b.M.nbytes * 2 for b in self._blocks))}
+
+
+class _RegionChecks:
+    """Every region's rows for batched exact checks.
+
+    Rows are padded to a multiple of 8 per region (``0 · θ <= +inf``), so that the violations
+    of a state are whole 64-bit words. The products go through float32 (float64 GEMM with 6
+    columns is 3-6x slower here) against thresholds moved by ``eps``, a bound on float32's
+    rounding: ``8 u sum_j |a_j| |x_j|`` for the conversions, products and sum (``u = 2^-24``)
+    plus the threshold's own rounding; twice that is used, for ``|x_j| <= xlim_j`` (twice the
+    box). A row is surely satisfied when ``A x <= bt - eps`` in float32 and surely violated when
+    ``A x > bt + eps`` (``bt = b + 1e-12``); states in between, or outside xlim, are checked in
+    float64.
+    """
+
+    def __init__(self, p, inbox=False):
+        self.lower, self.upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
+        self.inbox = inbox
+        self.xlim = 2.0 * np.maximum(np.abs(self.lower), np.abs(self.upper))
+        off = np.asarray(p.offsets, dtype=np.int64)
+        # With inbox=True only states inside the box are checked, and the rows that hold on
+        # the whole box are left out (fewer rows, often one word per region).
+        keep = ~_face_rows(p) if inbox else np.ones(len(p.b), dtype=bool)
+        self.kept = keep
+        self.AT, self.bt, self.AT32, self.lo32, self.hi32, self.deep32, self.W = (
+            [], [], [], [], [], [], [])
+        for r in range(int(p.n_regions)):
+            rows = np.arange(off[r], off[r + 1])[keep[off[r] : off[r + 1]]]
+            k = len(rows)
+            P = 8 * max(1, math.ceil(k / 8))
+            AT = np.zeros((p.ntheta, P))
+            AT[:, :k] = p.A[rows].T
+            bt = np.full(P, np.inf)
+            bt[:k] = p.b[rows] + _TIE
+            eps = _F32_EPS * (np.abs(AT).T @ self.xlim + np.abs(bt[:k]).max(initial=0.0))
+            self.AT.append(AT)
+            self.bt.append(bt)
+            self.AT32.append(AT.astype(np.float32))
+            with np.errstate(invalid="ignore"):  # (inf - inf on padding rows: inf)
+                self.lo32.append((bt - eps).astype(np.float32))
+                self.hi32.append((bt + eps).astype(np.float32))
+                self.deep32.append((bt - _DEEP - eps).astype(np.float32))
+            self.W.append(P // 8)
+
+    def near(self, X):
+        """States these checks may handle: (n,) bool (inside the box with inbox=True, else
+        within xlim; never non-finite ones)."""
+        with np.errstate(invalid="ignore"):
+            if self.inbox:
+                return (X >= self.lower).all(axis=1) & (X <= self.upper).all(axis=1)
+            return (np.abs(X) <= self.xlim).all(axis=1)
+
+    @staticmethod
+    def _any(viol, W):
+        """Any row flagged, per state: (n, P) bool -> (n,) bool, P = 8 W."""
+        w = viol.view(np.uint64)
+        if W == 1:
+            return w[:, 0] != 0
+        if W == 2:
+            return (w[:, 0] | w[:, 1]) != 0
+        return w.any(axis=1)
+
+    def inside(self, r, X, X32, st, near):
+        """Which of the states ``st`` region r really contains (``A x <= b + 1e-12``): (n_r,)
+        bool. X (n, ntheta) float64, X32 its float32 copy, near = self.near(X)."""
+        S = X32[st] @ self.AT32[r]  # (n_r, P)
+        W = self.W[r]
+        inside = ~self._any(S > self.lo32[r], W)  # no row possibly violated
+        out = self._any(S > self.hi32[r], W)  # some row surely violated
+        redo = np.flatnonzero(~(inside | out) | ~near[st])
+        if len(redo):
+            with np.errstate(over="ignore", invalid="ignore"):
+                inside[redo] = ((X[st[redo]] @ self.AT[r]) <= self.bt[r]).all(axis=1)
+        return inside
+
+
+def _ordered_search(checks, X32, g, top, idx):
+    """Try the regions ``top`` one after another (most likely first) on the states ``g``.
+
+    A state surely *deep* inside region r (every slack above ``_DEEP``, in float32 with the
+    rounding bound) is settled as r, which is exact because r is listed in ``top`` only when
+    no lower region that could hold the state reaches that deep into r
+    (:func:`dipctl.regions.certify_disjoint`); a state surely outside r goes on to the next
+    region; any other state (near r's boundary, or undecided) is left for the full search.
+
+    Parameters
+    ----------
+    checks : _RegionChecks
+    X32 : ndarray of float32, shape (n, ntheta)
+    g : ndarray of int, shape (n_g,)
+        States to try (all within checks.xlim).
+    top : list of int
+    idx : ndarray of int64, shape (n,)
+        Written for the settled states.
+
+    Returns
+    -------
+    ndarray of int: the states not settled.
+    """
+    rest = []
+    Xr = X32[g]
+    for r in top:
+        if not len(g):
+            break
+        S = Xr @ checks.AT32[r]
+        W = checks.W[r]
+        shallow = checks._any(S > checks.deep32[r], W)
+        out = checks._any(S > checks.hi32[r], W)
+        idx[g[~shallow]] = r
+        rest.append(g[shallow & ~out])
+        g, Xr = g[out], Xr[out]
+    rest.append(g)
+    return np.concatenate(rest)
+
+
+def _safe_order(p, checks, regions, lower_ids, bounds=None):
+    """Regions of ``regions`` (ranked) that the ordered search may settle states in.
+
+    Region r is safe when, for every region i < r in ``lower_ids(r)`` (the regions that can
+    hold a state where r is tried), no state really inside i is deep inside r: certified
+    cheaply when the certified intervals of i and r are disjoint along some direction
+    (``bounds = (lo, hi)``, (n_regions, m)), else by an LP (certify_disjoint).
+    """
+    pairs = sorted({(int(i), int(r)) for r in regions for i in lower_ids(r) if i < r})
+    if not pairs:
+        return list(regions)
+    pairs = np.array(pairs, dtype=np.int64)
+    ok = np.zeros(len(pairs), dtype=bool)
+    if bounds is not None:
+        lo, hi = bounds
+        i, r = pairs[:, 0], pairs[:, 1]
+        ok = ((lo[i] > hi[r]) | (hi[i] < lo[r])).any(axis=1)
+    rest = np.flatnonzero(~ok)
+    if len(rest):
+        # (only the rows the checks test are shrunk: box faces hold for states in the box)
+        ok[rest] = _regions.certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper,
+                                             pairs[rest], _DEEP * checks.kept)
+    unsafe = set(pairs[~ok, 1].tolist())
+    return [r for r in regions if r not in unsafe]
+
+
+class _SmallBatch:
+    """Batched search of a partition small enough for one block (no tree).
+
+    Ranked by how often they hold a random state (uniform in the box), the regions are tried
+    a few at a time, most likely first (float32, only the rows that are not box faces): on
+    the study's 19 regions two regions hold 80 % of the box, so nearly every state is settled
+    by the first matrix product, of 32 rows instead of 152. A state surely *deep* inside a
+    region (every slack above ``_DEEP``, float32 with the rounding bound) is settled there,
+    which is exact because a region is tried only when no lower region reaches that deep into
+    it (:func:`dipctl.regions.certify_disjoint`); a state surely outside every region of a
+    group goes on to the next group. The first group also tests the box (its faces, float32
+    with the same bound, NaN-safe): states not surely inside the box, near a region's
+    boundary, or in no region go through the block's exact search.
+    """
+
+    chunk = _SMALL_CHUNK
+    group = 4
+
+    def __init__(self, p, block):
+        self.block = block
+        self.F0 = block.F0[np.argsort(block.ids)]  # (n_regions, ntheta) by region index
+        self.g0 = block.g_arr[np.argsort(block.ids)]
+        checks = _RegionChecks(p, inbox=True)
+        rng = np.random.default_rng(0)
+        S = rng.uniform(p.lower, p.upper, (_SAMPLES, p.ntheta))
+        j, _ = block.first_batch(S)
+        counts = np.bincount(block.ids[j[j >= 0]], minlength=int(p.n_regions))
+        ranked = [int(r) for r in np.argsort(-counts, kind="stable") if counts[r] > 0]
+        top = _safe_order(p, checks, ranked, lambda r: range(r))
+        # The box faces as one-word "regions" (thresholds moved by eps), appended to the
+        # first group.
+        n = p.ntheta
+        lower, upper = checks.lower, checks.upper
+        nb = math.ceil(2 * n / 8)  # words of box faces (as nb one-word "regions")
+        box_AT = np.zeros((n, 8 * nb), dtype=np.float32)
+        box_AT[:, :n] = np.eye(n)
+        box_AT[:, n : 2 * n] = -np.eye(n)
+        eps = _F32_EPS * (checks.xlim + np.maximum(np.abs(lower), np.abs(upper)))
+        box_deep = np.full(box_AT.shape[1], np.inf, dtype=np.float32)
+        box_deep[:n] = upper - eps
+        box_deep[n : 2 * n] = -lower - eps
+        # Only regions with at most 8 rows left (one word) are grouped; the others are not
+        # tried (their states go through the exact search).
+        top = [r for r in top if checks.W[r] == 1]
+        self.groups = []
+        for s in range(0, len(top), self.group):
+            rs = top[s : s + self.group]
+            cols = [checks.AT32[r] for r in rs]
+            deep = [checks.deep32[r] for r in rs]
+            if s == 0:
+                cols.append(box_AT)
+                deep.append(box_deep)
+            self.groups.append((np.array(rs), np.hstack(cols), np.concatenate(deep), len(rs)))
+        self.top = top
+
+    def locate_u0(self, X):
+        """Region index and u0 of every state: (n, ntheta) -> (n,), (n,)."""
+        n = X.shape[0]
+        idx = np.full(n, -1, dtype=np.int64)
+        g = np.arange(n)
+        with np.errstate(over="ignore"):  # (|x| > 3e38: inf, not inside the box)
+            Xr = X.astype(np.float32)
+        outside = None
+        full = np.uint64(0x0101010101010101)  # a word of 8 rows, all satisfied
+        for q, (rs, AT, deep, k) in enumerate(self.groups):
+            if not len(g):
+                break
+            # "<=" rather than ">": NaN (from a NaN or inf state) is never deep inside.
+            with np.errstate(invalid="ignore"):
+                ok = np.less_equal(Xr @ AT, deep).view(np.uint64) == full  # (n_g, k [+ box])
+            if q == 0:
+                inbox = ok[:, k:].all(axis=1)
+                outside, ok = g[~inbox], ok[:, :k] & inbox[:, None]
+            j = ok.argmax(axis=1)
+            settled = ok[np.arange(len(g)), j]
+            idx[g[settled]] = rs[j[settled]]
+            # The others go on (a state near the boundary of a region of this group may still
+            # be deep inside a later one: then that is its lowest region, by the certificate).
+            keep = ~settled if q else ~settled & inbox
+            g, Xr = g[keep], Xr[keep]
+        jj = np.maximum(idx, 0)
+        with np.errstate(all="ignore"):
+            u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g0[jj]
+        rest = np.concatenate([g, outside]) if outside is not None else g
+        u[idx < 0] = np.nan
+        if len(rest):
+            j, uu = self.block.first_batch(X[rest])
+            idx[rest] = np.where(j >= 0, self.block.ids[np.maximum(j, 0)], -1)
+            u[rest] = uu
+        return idx, u
+
+    def locate(self, X):
+        return self.locate_u0(X)[0]
+
+
+class _TreeBatch:
+    """Batched search with the partition's HyperplaneTree, vectorised over states.
+
+    1. The walk, level by level for all states at once (y along split directions only;
+       leaves loop onto themselves so every state takes the same number of steps).
+    2. Per leaf (states sorted by leaf): an ordered first pass over the leaf's few regions
+       most likely to hold a state (:func:`_ordered_search`), which settles most states.
+    3. The other states: y along the leaf's filter directions, the filters by grid look-up,
+       AND-ed masks, and their set bits as (state, region) pairs.
+    4. Per region (pairs sorted by region, regions in *descending* order): the exact check;
+       a later (lower) region overwrites, so each state ends with the lowest region really
+       containing it.
+    5. States with survivors but none really containing them: the nearest-within-tol rule
+       (the survivors include every region within tol), exactly.
+    """
+
+    chunk = _BATCH_STATES
+
+    def __init__(self, p, tree):
+        self.p, self.tree = p, tree
+        self.A, self.b = p.A, p.b
+        self.offsets = np.asarray(p.offsets, dtype=np.int64)
+        self.tol = float(p.tol)
+        self.n_regions = int(p.n_regions)
+        nodes = len(tree.split_dim)
+        leaf = tree.split_dim < 0
+        D = tree.directions
+        walk_dims, dim = np.unique(np.where(leaf, 0, tree.split_dim), return_inverse=True)
+        self.walk_DT = np.ascontiguousarray(D[walk_dims].T)  # (ntheta, n_walk)
+        self.dim = dim.ravel()
+        self.val = np.where(leaf, np.inf, tree.split_val)
+        child = np.stack([np.where(leaf, np.arange(nodes), tree.left),
+                          np.where(leaf, np.arange(nodes), tree.right)], axis=1)
+        self.child = child.ravel()  # children of node i: [2 i] left, [2 i + 1] right
+        self.depth = int(tree.stats["depth"])
+        n_leaves = int(leaf.sum())
+        self.leaf_key = np.uint16 if n_leaves < 2**16 else np.int64
+        self.region_key = np.uint16 if self.n_regions < 2**16 else np.int64
+        self.lists = [tree.items[tree.leaf_start[i] : tree.leaf_stop[i]]
+                      for i in np.flatnonzero(leaf)]
+        # Per leaf: y along its filter directions, scaled and shifted so that it is the grid
+        # cell + 1 (clipped to [0, G + 1]), and per filter (cell -> mask row, masks).
+        nf = tree.n_filter
+        self.leaf_filters = []
+        for li, lst in enumerate(self.lists):
+            W = int(tree.filter_words[li])
+            full = np.zeros(64 * W, dtype=bool)
+            full[: len(lst)] = True
+            full = np.packbits(full, bitorder="little").view("<u8").copy()
+            dims = [int(d) for d in tree.filter_dims[li] if d >= 0]
+            f = li * nf + np.arange(len(dims))
+            sc = tree.grid_scale[f]
+            DTs = np.ascontiguousarray(D[dims].T * sc)  # (ntheta, n_filter)
+            shift = 1.0 - tree.grid_lo[f] * sc
+            top = np.array([len(tree.grid_mask[k]) - 1.0 for k in f])
+            filt = [(tree.grid_mask[k], tree.masks[tree.mask_start[k] : tree.mask_start[k + 1]]
+                     .reshape(-1, W)) for k in f]
+            self.leaf_filters.append((DTs, shift, top, filt, full))
+        self.checks = _RegionChecks(p)
+        self.top = [[] for _ in self.lists]
+        self._rank_leaves()
+
+    def _rank_leaves(self):
+        """Per leaf, the regions holding at least 5 % of the leaf's random states (up to 4,
+        most likely first), kept where certified safe for the ordered first pass."""
+        p = self.p
+        rng = np.random.default_rng(0)
+        S = rng.uniform(p.lower, p.upper, (max(_SAMPLES, 20 * self.n_regions), p.ntheta))
+        idx = self.locate(S)
+        li = self.tree.leaf_index[self.walk(S)]
+        ok = idx >= 0
+        key = li[ok] * self.n_regions + idx[ok]
+        keys, counts = np.unique(key, return_counts=True)
+        per_leaf = np.bincount(li, minlength=len(self.lists))
+        cands = {}
+        for k, c in zip(keys.tolist(), counts.tolist(), strict=True):
+            leaf, r = divmod(k, self.n_regions)
+            if c >= max(2, 0.05 * per_leaf[leaf]):
+                cands.setdefault(leaf, []).append((-c, r))
+        wanted = {leaf: [r for _, r in sorted(v)[:4]] for leaf, v in cands.items()}
+        listed = {}  # regions that can hold a state where r is tried: r's leaves' lists
+        for leaf, rs in wanted.items():
+            for r in rs:
+                listed.setdefault(r, set()).update(self.lists[leaf].tolist())
+        safe = set(_safe_order(p, self.checks, sorted(listed), lambda r: listed[r],
+                               (self.tree.lo, self.tree.hi)))
+        for leaf, rs in wanted.items():
+            self.top[leaf] = [r for r in rs if r in safe]
+
+    def walk(self, X):
+        """Leaf node of every state: (n, ntheta) -> (n,) int64."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            Y = X @ self.walk_DT  # (n, n_walk)
+        Yf = Y.ravel()
+        base = np.arange(X.shape[0]) * Y.shape[1]
+        node = np.zeros(X.shape[0], dtype=np.int64)
+        dim, val, child = self.dim, self.val, self.child
+        for _ in range(self.depth):
+            right = Yf[base + dim[node]] > val[node]
+            node = child[2 * node + right]
+        return node
+
+    def locate(self, X):
+        """Region of every finite state: (n, ntheta) -> (n,) int64, -1 outside."""
+        n = X.shape[0]
+        idx = np.full(n, -1, dtype=np.int64)
+        li = self.tree.leaf_index[self.walk(X)]
+        order = np.argsort(li.astype(self.leaf_key), kind="stable")
+        bounds = np.searchsorted(li[order], np.arange(len(self.lists) + 1))
+        checks = self.checks
+        with np.errstate(over="ignore"):  # (|x| > 3e38: inf, beyond xlim anyway)
+            X32 = X.astype(np.float32)
+        near = checks.near(X)
+        ps, pr = [], []
+        one = np.uint64(1)
+        for leaf in np.flatnonzero(np.diff(bounds)):
+            g = order[bounds[leaf] : bounds[leaf + 1]]
+            lst = self.lists[leaf]
+            if len(lst) == 0:
+                continue
+            if self.top[leaf]:
+                fast = near[g]
+                g = np.concatenate([_ordered_search(checks, X32, g[fast], self.top[leaf], idx),
+                                    g[~fast]])
+                if not len(g):
+                    continue
+            DTs, shift, top, filt, full = self.leaf_filters[leaf]
+            if not filt:
+                mk = np.repeat(full[None], len(g), axis=0)
+            else:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    C = X[g] @ DTs  # (n_g, n_filter): grid cells + 1 once shifted, clipped
+                    C += shift
+                    np.clip(C, 0.0, top, out=C)
+                cells = C.astype(np.intp)
+                cell, masks = filt[0]
+                mk = masks[cell[cells[:, 0]]]
+                for j in range(1, len(filt)):
+                    cell, masks = filt[j]
+                    mk &= masks[cell[cells[:, j]]]
+            si, wi = np.nonzero(mk)
+            w = mk[si, wi]
+            while len(w):
+                low = w & (~w + one)  # lowest set bit
+                pos = (np.frexp(low.astype(np.float64))[1] - 1) + 64 * wi
+                ps.append(g[si])
+                pr.append(lst[pos])
+                w ^= low
+                keep = np.flatnonzero(w)
+                si, wi, w = si[keep], wi[keep], w[keep]
+        if not ps:
+            return idx
+        pair_state, pair_region = np.concatenate(ps), np.concatenate(pr)
+        order = np.argsort(pair_region.astype(self.region_key), kind="stable")
+        bounds = np.searchsorted(pair_region[order], np.arange(self.n_regions + 1))
+        for r in np.flatnonzero(np.diff(bounds))[::-1]:
+            st = pair_state[order[bounds[r] : bounds[r + 1]]]
+            idx[st[checks.inside(r, X, X32, st, near)]] = r
+        rare = idx[pair_state] < 0
+        if rare.any():
+            ps, pr = pair_state[rare], pair_region[rare]
+            order = np.lexsort((pr, ps))
+            ps, pr = ps[order], pr[order]
+            worst = _regions.pair_worst_slack(self.A, self.b, self.offsets, X, ps, pr)
+            nearest = _regions.choose_from_pairs(ps, pr, worst, n, self.tol)
+            idx[ps] = nearest[ps]
+        return idx

@@ -7,13 +7,19 @@ scaled to [-1, 1]* (see :mod:`dipctl.mpqp`), so one tolerance means the same thi
 direction and in every region: θ is inside region ``i`` when ``min(b - A θ) ≥ -tol`` over the
 region's rows.
 
-Two locators, with the same answer (see :func:`choose_region`: the lowest region index that
+Three locators, with the same answer (see :func:`choose_region`: the lowest region index that
 contains θ; in the band of width tol around the partition, the nearest region; -1 if none):
 
 - :func:`locate_all` evaluates every row for a block of points at once (numpy, no Python loop over
   points). Its cost grows with the total number of rows.
 - :class:`SearchTree` first narrows the candidates with a k-d tree over the regions' bounding
-  boxes, then checks only the candidates' rows. Use it for large partitions.
+  boxes, then checks only the candidates' rows (:meth:`Partition.locate` on large partitions).
+- :class:`HyperplaneTree` narrows them with oblique splits along the regions' own facet normals
+  and per-leaf interval filters, to ~2 candidates where bounding boxes leave tens to hundreds
+  (thin and wedge-shaped regions); :mod:`dipctl.fastlaw` walks it.
+
+:func:`certify_disjoint` proves that no region reaches into another's interior (what lets a
+search stop at the first region a state is deep inside).
 """
 
 from __future__ import annotations
@@ -228,3 +234,668 @@ class SearchTree:
             pick = choose_region(worst, tol)
             out[group] = np.where(pick >= 0, cand[pick], -1)
         return out
+
+
+# --------------------------------------------------------------------------------------------
+# Oblique search tree with interval filters
+# --------------------------------------------------------------------------------------------
+
+#: Slack (scaled units) added to certified bounds against the rounding of y = D θ at run time.
+_ROUND_PAD = 1e-10
+#: A certified bound this much above the extreme vertex's value counts as loose (try better).
+_LOOSE = 1e-9
+
+
+@dataclass(frozen=True)
+class HyperplaneTree:
+    """Point location for partitions of thin or wedge-shaped regions, with exact candidate sets.
+
+    Bounding boxes do not separate long slivers and wedges (on the cart-bounded problems
+    about 20 to 40 boxes contain a random state, on the study-like one 156 of 195). This
+    structure uses ``m`` directions instead: the ``ntheta`` axes and up to ``n_normals`` of the
+    regions' own facet normals, spread out on the sphere (farthest-point sampling), and for
+    every region a *certified* interval ``[lo, hi]`` of ``y = D θ`` along each direction: an
+    outer polytope of the region (with 32 facet normals it nearly coincides with the region).
+
+    1. **Tree.** A state first descends a shallow binary tree of oblique hyperplanes
+       ``D[d] · θ <= v`` (``y`` once, then one comparison per level). A region is listed on
+       each side its interval reaches (regions straddling a split go to both children), so
+       every leaf lists, ascending, every region whose outer polytope meets the leaf's cell.
+       Thin regions at many angles straddle every split, so the tree alone stalls at ~50
+       listed regions on the cart-bounded problems; it only bounds the lists' length.
+    2. **Filter.** A region can contain the state only if its interval contains ``y`` along
+       every direction. Each leaf keeps, for a few directions chosen for it, the sorted
+       endpoints of its regions' intervals and, for each segment between two endpoints, the
+       set (a bit mask over the leaf's list) of regions whose interval meets it. Intersecting
+       the sets of the state's segments leaves ~2 survivors of hundreds, a superset of the
+       regions that can contain the state, which are then checked exactly.
+
+    The intervals bound each region *widened by* ``expand`` (``{θ : A θ <= b + expand}``; with
+    ``expand = tol`` the survivors include every region within ``tol`` of the state, so both
+    rules of :func:`choose_region` give the same answer from the survivors as from all
+    regions). They are rigorous: each bound is ``λ · (b + expand) + ‖D_d - Aᵀλ‖₁ (1 + expand)``
+    for some ``λ >= 0`` (weak LP duality over the region, which lies in the box), with ``λ`` from
+    the rows meeting at the region's vertex that is extreme along ``D_d`` (Qhull), so a missed or
+    inaccurate vertex can only make a bound looser, never wrong.
+
+    Attributes
+    ----------
+    directions : ndarray, shape (m, ntheta)
+        ``y = directions @ θ`` (original units).
+    lo, hi : ndarray, shape (n_regions, m)
+        Certified bounds of ``y`` over each widened region (padded against rounding).
+    split_dim, split_val, left, right : ndarray, shape (n_nodes,)
+        Internal nodes: go to ``left`` when ``y[split_dim] <= split_val``, else ``right``.
+        Leaves have ``split_dim == -1``.
+    leaf_start, leaf_stop : ndarray of int, shape (n_nodes,)
+        A leaf's regions are ``items[leaf_start:leaf_stop]`` (ascending).
+    items : ndarray of int64
+    leaf_index : ndarray of int64, shape (n_nodes,)
+        Leaf number of a leaf node (-1 for internal nodes); indexes the filters.
+    filter_dims : ndarray of int64, shape (n_leaves, n_filter)
+        Directions filtered in each leaf (-1: unused slot).
+    filter_words : ndarray of int64, shape (n_leaves,)
+        64-bit words per mask in each leaf (``ceil(len(list) / 64)``).
+    filter_start : ndarray of int64, shape (n_leaves * n_filter + 1,)
+        Filter ``f = leaf * n_filter + slot`` has breakpoints
+        ``filter_points[filter_start[f]:filter_start[f + 1]]`` (ascending).
+    mask_start : ndarray of int64, shape (n_leaves * n_filter + 1,)
+        ... and masks ``masks[mask_start[f]:mask_start[f + 1]]``, ``len(points) + 1`` of
+        ``filter_words[leaf]`` words each: a state goes to mask
+        ``bisect_right(points, y[d])``; bit ``j`` of word ``w`` is region
+        ``64 w + j`` of the leaf's list. (More masks follow, for the grid.)
+    grid_lo, grid_scale : ndarray, shape (n_leaves * n_filter,)
+    grid_mask : ndarray of int32, shape (n_leaves * n_filter, G + 2)
+        The same look-up without a binary search (batches): cell
+        ``c = clip(floor((y - grid_lo) * grid_scale) + 1, 0, G + 1)`` uses mask
+        ``grid_mask[f, c]`` of the filter, a superset of the segment's mask (a cell holding
+        breakpoints, widened by one segment each side against rounding, takes the union).
+    stats : dict
+        Sizes and build times.
+    """
+
+    directions: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    split_dim: np.ndarray
+    split_val: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    leaf_start: np.ndarray
+    leaf_stop: np.ndarray
+    items: np.ndarray
+    leaf_index: np.ndarray
+    filter_dims: np.ndarray
+    filter_words: np.ndarray
+    filter_start: np.ndarray
+    filter_points: np.ndarray
+    mask_start: np.ndarray
+    masks: np.ndarray
+    grid_lo: np.ndarray
+    grid_scale: np.ndarray
+    grid_mask: np.ndarray
+    stats: dict
+
+    @staticmethod
+    def build(A, b, offsets, lower, upper, centres, expand, *, n_normals=32, leaf_size=64,
+              n_filter=8, max_segments=256, max_depth=32, max_items=None):
+        """Build the tree and its filters.
+
+        Parameters
+        ----------
+        A, b, offsets :
+            Region rows as in :func:`locate_all`, scaled as in :mod:`dipctl.mpqp` (unit
+            normals in the box scaled to [-1, 1]); every region bounded by its rows, inside
+            the box.
+        lower, upper : ndarray, shape (ntheta,)
+        centres : ndarray, shape (n_regions, ntheta)
+            A point inside each region (its Chebyshev centre).
+        expand : float
+            Regions are widened by this slack (scaled units) before bounding: the location
+            tolerance.
+        n_normals : int
+            Facet normals used as directions besides the axes.
+        leaf_size : int
+            Stop splitting a node that lists at most this many regions.
+        n_filter : int
+            Directions filtered per leaf.
+        max_segments : int
+            At most this many segments per filter (memory: segments x regions bits).
+        max_items : int, optional
+            Bound on the total length of the leaves' lists; default 8 per region.
+        """
+        import time
+
+        t0 = time.perf_counter()
+        A = np.asarray(A, dtype=float)
+        b = np.asarray(b, dtype=float)
+        offsets = np.asarray(offsets, dtype=np.int64)
+        lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+        n_regions = len(offsets) - 1
+        ctr, hw = 0.5 * (upper + lower), 0.5 * (upper - lower)
+        # Scaled units (θ̃ = (θ - ctr) / hw in [-1, 1]): unit normals, one tolerance everywhere.
+        As = A * hw
+        bs = b - A @ ctr
+        xbound = 1.0 + expand + 1e-12  # every widened region lies in |θ̃_j| <= xbound
+        cs = (np.asarray(centres, float) - ctr) / hw
+        D = _spread_normals(As, n_normals)  # (m, n) scaled units, axes first
+        stats = {"directions": len(D)}
+        hi_s, lo_s, cert = _certified_intervals(As, bs, offsets, cs, D, xbound, expand)
+        stats.update(cert)
+        stats["interval_seconds"] = time.perf_counter() - t0
+        # Original units: y = D θ̃ = (D / hw) θ - (D / hw) ctr.
+        Do = D / hw
+        shift = Do @ ctr
+        lo = lo_s + shift - _ROUND_PAD
+        hi = hi_s + shift + _ROUND_PAD
+        if max_items is None:
+            max_items = 8 * n_regions
+        tree = _build_interval_tree(lo, hi, leaf_size, max_depth, max_items)
+        stats.update(tree.pop("stats"))
+        leaves = np.flatnonzero(tree["split_dim"] < 0)
+        leaf_index = np.full(len(tree["split_dim"]), -1, dtype=np.int64)
+        leaf_index[leaves] = np.arange(len(leaves))
+        lists = [tree["items"][tree["leaf_start"][i] : tree["leaf_stop"][i]] for i in leaves]
+        filters = _leaf_filters(lo, hi, lists, n_filter, max_segments)
+        stats["filter_bytes"] = int(filters["masks"].nbytes + filters["filter_points"].nbytes)
+        stats["build_seconds"] = time.perf_counter() - t0
+        return HyperplaneTree(directions=Do, lo=lo, hi=hi, leaf_index=leaf_index, stats=stats,
+                              **tree, **filters)
+
+    @property
+    def n_filter(self) -> int:
+        return self.filter_dims.shape[1]
+
+    def walk(self, Y):
+        """Leaf node of every point from its ``y = D θ``, vectorised: (n, m) -> (n,) int64.
+
+        NaN goes right (as in a one-state walk ``y <= v``)."""
+        n = Y.shape[0]
+        node = np.zeros(n, dtype=np.int64)
+        act = np.arange(n) if self.split_dim[0] >= 0 else np.zeros(0, dtype=np.int64)
+        dim, val, left, right = self.split_dim, self.split_val, self.left, self.right
+        while len(act):
+            nd = node[act]
+            nd = np.where(Y[act, dim[nd]] <= val[nd], left[nd], right[nd])
+            node[act] = nd
+            act = act[dim[nd] >= 0]
+        return node
+
+    def leaf_masks(self, leaf, Y):
+        """Filter masks of points in one leaf: (n, m) -> (n, words) uint64 (bit j of word w:
+        region 64 w + j of the leaf's list may contain the point)."""
+        li = self.leaf_index[leaf]
+        W = int(self.filter_words[li])
+        k = int(self.leaf_stop[leaf] - self.leaf_start[leaf])
+        m = np.zeros((Y.shape[0], W), dtype=np.uint64)
+        full = np.zeros(64 * W, dtype=bool)
+        full[:k] = True
+        m[:] = np.packbits(full, bitorder="little").view("<u8")
+        for slot in range(self.n_filter):
+            d = self.filter_dims[li, slot]
+            if d < 0:
+                break
+            f = li * self.n_filter + slot
+            pts = self.filter_points[self.filter_start[f] : self.filter_start[f + 1]]
+            masks = self.masks[self.mask_start[f] : self.mask_start[f + 1]].reshape(-1, W)
+            m &= masks[np.searchsorted(pts, Y[:, d], side="right")]
+        return m
+
+    def candidates(self, Y):
+        """Every (point, region) pair that survives the filters, vectorised over points.
+
+        Parameters
+        ----------
+        Y : ndarray, shape (n, m)
+            ``y = D θ`` of each point.
+
+        Returns
+        -------
+        point, region : ndarray of int64, shape (n_pairs,)
+            Sorted by point, then region (ascending).
+        """
+        node = self.walk(Y)
+        order = np.argsort(node, kind="stable")
+        cuts = np.flatnonzero(np.diff(node[order])) + 1
+        pts, regs = [], []
+        for group in np.split(order, cuts) if len(order) else []:
+            leaf = node[group[0]]
+            lst = self.items[self.leaf_start[leaf] : self.leaf_stop[leaf]]
+            if len(lst) == 0:
+                continue
+            m = self.leaf_masks(leaf, Y[group])
+            bits = np.unpackbits(m.view(np.uint8), axis=1, bitorder="little")
+            i, j = np.nonzero(bits)
+            pts.append(group[i])
+            regs.append(lst[j])
+        if not pts:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        point, region = np.concatenate(pts), np.concatenate(regs)
+        order = np.lexsort((region, point))
+        return point[order], region[order]
+
+    def locate(self, A, b, offsets, theta, tol):
+        """Same contract as :func:`locate_all`, checking only each point's surviving regions.
+
+        Exact when the tree was built with ``expand >= tol``.
+        """
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        n = theta.shape[0]
+        if n == 0:
+            return np.full(0, -1, dtype=np.int64)
+        with np.errstate(invalid="ignore"):
+            point, region = self.candidates(theta @ self.directions.T)
+        offsets = np.asarray(offsets, dtype=np.int64)
+        worst = pair_worst_slack(A, b, offsets, theta, point, region)
+        return choose_from_pairs(point, region, worst, n, tol)
+
+
+def pair_worst_slack(A, b, offsets, theta, point, region):
+    """``min(b_r - A_r θ_p)`` of every (point, region) pair, grouped by region (vectorised).
+
+    theta: (n, ntheta); point, region: (n_pairs,) -> (n_pairs,)."""
+    worst = np.empty(len(point))
+    order = np.argsort(region, kind="stable")
+    cuts = np.flatnonzero(np.diff(region[order])) + 1
+    for group in np.split(order, cuts) if len(order) else []:
+        r = region[group[0]]
+        a, e = offsets[r], offsets[r + 1]
+        with np.errstate(invalid="ignore"):
+            worst[group] = (b[a:e] - theta[point[group]] @ A[a:e].T).min(axis=1)
+    return worst
+
+
+def choose_from_pairs(point, region, worst, n, tol):
+    """The rule of :func:`choose_region` from (point, region, worst slack) pairs sorted by
+    point then region: the lowest region really containing each point, else the nearest
+    within tol (lowest on ties), else -1. Returns (n,) int64."""
+    out = np.full(n, -1, dtype=np.int64)
+    if len(point) == 0:
+        return out
+    starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]])
+    pts = point[starts]
+    big = np.iinfo(np.int64).max
+    inside = np.minimum.reduceat(np.where(worst >= -_TIE, region, big), starts)
+    w = np.where(np.isnan(worst), -np.inf, worst)
+    best = np.maximum.reduceat(w, starts)
+    rep = np.repeat(best, np.diff(np.r_[starts, len(point)]))
+    nearest = np.minimum.reduceat(np.where(w == rep, region, big), starts)
+    pick = np.where(inside < big, inside, np.where(best >= -tol, nearest, -1))
+    out[pts] = pick
+    return out
+
+
+def _spread_normals(As, k):
+    """The axes and ``k`` facet normals spread out on the sphere (greedy farthest point).
+
+    ``As`` (rows, n) are unit normals. Box faces (a single nonzero) are the axes already; a
+    normal and its opposite are the same direction. Returns (n + k', n), k' <= k.
+    """
+    n = As.shape[1]
+    U = As[(np.abs(As) > 1e-12).sum(axis=1) > 1]
+    D = [np.eye(n)]
+    if len(U) and k > 0:
+        dist = 1.0 - np.abs(U).max(axis=1)  # 1 - |cos| to the nearest chosen direction
+        for _ in range(k):
+            i = int(np.argmax(dist))
+            if dist[i] < 1e-9:  # every normal is (nearly) chosen already
+                break
+            D.append(U[i][None])
+            dist = np.minimum(dist, 1.0 - np.abs(U @ U[i]))
+    return np.vstack(D)
+
+
+def _region_vertices(As, bs, centre):
+    """Vertices (k, n) of the polytope {x : As x <= bs} (Qhull; ``centre`` strictly inside)."""
+    from scipy.spatial import HalfspaceIntersection
+
+    return HalfspaceIntersection(np.hstack([As, -bs[:, None]]), centre).intersections
+
+
+def _dual_bound(Ar, br, d, lam, xbound):
+    """Upper bound of d · x over {Ar x <= br} ∩ {|x_j| <= xbound}, from multipliers lam."""
+    lam = np.maximum(lam, 0.0)
+    res = d - Ar.T @ lam
+    bound = float(lam @ br + np.abs(res).sum() * xbound)
+    return bound + 1e-13 * (1.0 + abs(bound))
+
+
+def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
+    """Certified max of D x and of -D x over every region {As x <= bs + expand} (scaled units).
+
+    Returns (hi (n_regions, m), lo (n_regions, m), stats). For each region and direction, the
+    n rows nearest to the region's extreme vertex along it (Qhull, on the region itself) give
+    multipliers ``λ`` solving ``A_rowsᵀ λ = d``; the bound ``λ⁺ · (b + expand) + ‖d - Aᵀλ⁺‖₁
+    xbound`` holds for any ``λ⁺ >= 0``. Where it is loose (a degenerate vertex, where any n of
+    the rows meeting there need not span its normal cone), all rows active at the vertex are
+    tried (non-negative least squares), then an LP (daqp); for regions Qhull cannot handle,
+    LPs; the box bound is the last resort.
+    """
+    from scipy.optimize import nnls
+
+    n_regions = len(offsets) - 1
+    m, n = D.shape
+    DD = np.vstack([D, -D])  # (2m, n)
+    bound = np.empty((n_regions, 2 * m))
+    stats = {"qhull_failed": 0, "loose": 0, "lps": 0}
+    box_bound = np.abs(DD).sum(axis=1) * xbound
+    for i in range(n_regions):
+        a, e = int(offsets[i]), int(offsets[i + 1])
+        Ar, br = As[a:e], bs[a:e]
+        bx = br + expand
+        try:
+            V = _region_vertices(Ar, br, centres[i])
+        except Exception:  # noqa: BLE001 - qhull errors: degenerate or unbounded input
+            stats["qhull_failed"] += 1
+            bound[i] = np.minimum([_lp_bound(Ar, bx, d, xbound, stats) for d in DD], box_bound)
+            continue
+        vals = V @ DD.T  # (k, 2m)
+        best = np.argmax(vals, axis=0)  # extreme vertex per direction
+        vmax = vals[best, np.arange(2 * m)]
+        slack = br[None, :] - V[best] @ Ar.T  # (2m, rows)
+        R = np.argpartition(slack, n - 1, axis=1)[:, :n]  # (2m, n) rows meeting there
+        M = np.transpose(Ar[R], (0, 2, 1))  # columns: the rows' normals
+        try:
+            lam = np.linalg.solve(M, DD[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            lam = np.einsum("kij,kj->ki", np.linalg.pinv(M), DD)
+        lam = np.maximum(lam, 0.0)
+        res = DD - np.einsum("kij,kj->ki", M, lam)
+        bnd = (lam * bx[R]).sum(axis=1) + np.abs(res).sum(axis=1) * xbound
+        bnd += 1e-13 * (1.0 + np.abs(bnd))
+        # Widening every row by ``expand`` moves the extreme point by about expand * Σλ.
+        target = vmax + expand * lam.sum(axis=1) + _LOOSE
+        for q in np.flatnonzero(~(bnd <= target)):
+            # Degenerate vertex: the rows active there span its whole normal cone.
+            stats["loose"] += 1
+            act = np.flatnonzero(slack[q] <= 1e-9)
+            if len(act) > n:
+                lam_a, _ = nnls(Ar[act].T, DD[q])
+                full = np.zeros(e - a)
+                full[act] = lam_a
+                bnd[q] = min(bnd[q], _dual_bound(Ar, bx, DD[q], full, xbound))
+            if not bnd[q] <= vmax[q] + expand * 10 + _LOOSE:
+                bnd[q] = min(bnd[q], _lp_bound(Ar, bx, DD[q], xbound, stats))
+        bound[i] = np.minimum(bnd, box_bound)
+    return bound[:, :m], -bound[:, m:], stats
+
+
+def _lp_bound(Ar, br, d, xbound, stats):
+    """Certified upper bound of d · x over {Ar x <= br} (in the box) from an LP's multipliers."""
+    import daqp
+    from scipy.optimize import nnls
+
+    stats["lps"] += 1
+    k, n = Ar.shape
+    x, _, flag, info = daqp.solve(np.zeros((n, n)), -d, Ar, br, np.full(k, -1e30),
+                                  np.zeros(k, dtype=np.int32), eps_prox=1e-2)
+    box = float(np.abs(d).sum() * xbound)
+    if flag != 1:
+        return box
+    bnd = _dual_bound(Ar, br, d, info["lam"], xbound)
+    # daqp's multipliers can be loose on thin slabs: the rows active at its point, by NNLS.
+    act = np.flatnonzero(br - Ar @ x <= 1e-7)
+    if len(act):
+        lam_a, _ = nnls(Ar[act].T, d)
+        full = np.zeros(k)
+        full[act] = lam_a
+        bnd = min(bnd, _dual_bound(Ar, br, d, full, xbound))
+    return min(bnd, box)
+
+
+def _build_interval_tree(lo, hi, leaf_size, max_depth, max_items):
+    """k-d tree over the boxes [lo, hi] (n_regions, m) in y-space.
+
+    Each split minimises the larger child (regions whose interval reaches both sides go to
+    both). Breadth first, so that the item budget stops the deepest nodes, not one branch.
+    """
+    from collections import deque
+
+    n_regions, m = lo.shape
+    split_dim, split_val, left, right, leaf_start, leaf_stop = [], [], [], [], [], []
+    items: list[np.ndarray] = []
+    n_items = 0
+    pending = n_regions  # items the queued nodes would hold as leaves
+    qs = np.array([0.2, 0.35, 0.5, 0.65, 0.8])
+
+    def new_node():
+        for lst in (split_dim, split_val, left, right, leaf_start, leaf_stop):
+            lst.append(-1)
+        return len(split_dim) - 1
+
+    queue = deque([(new_node(), np.arange(n_regions), 0)])
+    depth_max = 0
+    while queue:
+        node, ids, depth = queue.popleft()
+        pending -= len(ids)
+        best = None
+        k = len(ids)
+        if k > leaf_size and depth < max_depth:
+            L, H = lo[ids], hi[ids]  # (k, m)
+            # Score every direction at a few quantiles of the intervals' centres ...
+            vals = np.quantile(0.5 * (L + H), qs, axis=0)  # (nq, m)
+            nl = (L[None] <= vals[:, None]).sum(axis=1)  # (nq, m)
+            nr = (H[None] > vals[:, None]).sum(axis=1)
+            score = np.maximum(nl, nr) + 0.01 * (nl + nr)
+            # ... then, on the 3 best, every region's upper end as the split value.
+            for d in np.argsort(score.min(axis=0))[:3]:
+                hs = np.sort(H[:, d])
+                cl = np.searchsorted(np.sort(L[:, d]), hs, side="right")
+                cr = k - np.searchsorted(hs, hs, side="right")
+                sc = np.maximum(cl, cr) + 0.01 * (cl + cr)
+                j = int(np.argmin(sc))
+                if max(cl[j], cr[j]) < k and (best is None or sc[j] < best[0]):
+                    best = (sc[j], int(d), float(hs[j]))
+            if best is not None:
+                _, d, v = best
+                in_left, in_right = L[:, d] <= v, H[:, d] > v
+                grown = int(in_left.sum() + in_right.sum())
+                if n_items + pending + grown > max_items:
+                    best = None
+        if best is None:
+            leaf_start[node] = n_items
+            items.append(np.sort(ids))
+            n_items += k
+            leaf_stop[node] = n_items
+            depth_max = max(depth_max, depth)
+            continue
+        _, d, v = best
+        split_dim[node], split_val[node] = d, v
+        ln, rn = new_node(), new_node()
+        left[node], right[node] = ln, rn
+        queue.append((ln, ids[in_left], depth + 1))
+        queue.append((rn, ids[in_right], depth + 1))
+        pending += grown
+    split_dim = np.array(split_dim, dtype=np.int64)
+    leaf_start = np.array(leaf_start, dtype=np.int64)
+    leaf_stop = np.array(leaf_stop, dtype=np.int64)
+    sizes = (leaf_stop - leaf_start)[split_dim < 0]
+    return {
+        "split_dim": split_dim,
+        "split_val": np.array(split_val, dtype=float),
+        "left": np.array(left, dtype=np.int64),
+        "right": np.array(right, dtype=np.int64),
+        "leaf_start": leaf_start,
+        "leaf_stop": leaf_stop,
+        "items": np.concatenate(items) if items else np.zeros(0, dtype=np.int64),
+        "stats": {"nodes": len(split_dim), "leaves": int((split_dim < 0).sum()),
+                  "items": int(n_items), "depth": depth_max,
+                  "leaf_max": int(sizes.max(initial=0))},
+    }
+
+
+def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
+    """Interval filters of every leaf (see :class:`HyperplaneTree`).
+
+    Directions are chosen greedily per leaf to minimise the expected number of survivors for
+    a state spread uniformly over the hull of the leaf's intervals, each region counting the
+    product of its relative widths along the chosen directions.
+
+    Parameters
+    ----------
+    lo, hi : ndarray, shape (n_regions, m)
+    lists : list of ndarray of int
+        The regions of each leaf (ascending).
+    n_filter, max_segments : int
+    grid_cells : int
+        Cells of the uniform grid that maps y to a mask without a binary search (batches).
+
+    Returns
+    -------
+    dict with ``filter_dims``, ``filter_words``, ``filter_start``, ``filter_points``,
+    ``mask_start``, ``masks``, ``grid_lo``, ``grid_scale``, ``grid_mask`` (see
+    :class:`HyperplaneTree`).
+    """
+    n_leaves = len(lists)
+    G = grid_cells
+    dims = np.full((n_leaves, n_filter), -1, dtype=np.int64)
+    words = np.zeros(n_leaves, dtype=np.int64)
+    points, masks, pstart, mstart = [], [], [0], [0]
+    grid_lo = np.zeros(n_leaves * n_filter)
+    grid_scale = np.zeros(n_leaves * n_filter)
+    grid_mask = np.zeros((n_leaves * n_filter, G + 2), dtype=np.int32)
+    for li, ids in enumerate(lists):
+        k = len(ids)
+        W = max(1, -(-k // 64))
+        words[li] = W
+        L, H = lo[ids], hi[ids]
+        chosen: list[int] = []
+        if k > 1:
+            ext = H.max(axis=0) - L.min(axis=0)
+            frac = np.clip((H - L) / np.maximum(ext, 1e-300), 0.0, 1.0)  # (k, m)
+            alive = np.ones(k)
+            for _ in range(n_filter):
+                expect = alive @ frac
+                expect[chosen] = np.inf
+                d = int(np.argmin(expect))
+                if not expect[d] < alive.sum() * (1 - 1e-3):
+                    break  # no direction filters any more
+                chosen.append(d)
+                alive = alive * frac[:, d]
+        dims[li, : len(chosen)] = chosen
+        for slot in range(n_filter):
+            f = li * n_filter + slot
+            if slot >= len(chosen):
+                pstart.append(pstart[-1])
+                mstart.append(mstart[-1])
+                continue
+            d = chosen[slot]
+            bp = np.unique(np.concatenate([L[:, d], H[:, d]]))
+            if len(bp) > max_segments:
+                # Memory grows as segments x regions: merge segments (a superset again).
+                bp = bp[np.linspace(0, len(bp) - 1, max_segments).round().astype(int)]
+            # Mask s >= 1 is for [bp[s-1], bp[s]) and holds every region whose (closed)
+            # interval meets [bp[s-1], bp[s]] (a superset); mask 0 (y < bp[0]) is empty.
+            seg_lo, seg_hi = bp, np.append(bp[1:], np.inf)
+            cover = np.zeros((len(bp) + 1, 64 * W), dtype=bool)
+            cover[1:, :k] = ((L[:, d][None, :] <= seg_hi[:, None])
+                             & (H[:, d][None, :] >= seg_lo[:, None]))
+            # Uniform grid over [bp[0], bp[-1]]: cell c >= 1 covers [g0 + (c-1) h, g0 + c h]
+            # (widened by 1e-6 h: the rounding of (y - g0) * scale is far smaller), and uses
+            # the mask of its segment, or for a cell holding breakpoints the union of its
+            # segments' masks (appended after them); cell 0 is below bp[0], G + 1 above.
+            g0, h = float(bp[0]), float(bp[-1] - bp[0]) / G
+            scale = 1.0 / h if h > 0 else 0.0
+            edges = g0 + h * np.arange(G + 1)
+            first = np.searchsorted(bp, edges[:-1] - 1e-6 * h, side="right")
+            last = np.searchsorted(bp, edges[1:] + 1e-6 * h, side="right")
+            base = len(bp) + 2
+            keys, inv = np.unique(first * base + last, return_inverse=True)
+            spans = np.stack([keys // base, keys % base], axis=1)
+            one = spans[:, 0] == spans[:, 1]
+            count = np.cumsum(cover, axis=0)  # union of segments a..e: count[e] - count[a-1]
+            multi = spans[~one]
+            union = (count[multi[:, 1]] - count[np.maximum(multi[:, 0] - 1, 0)]
+                     + cover[multi[:, 0]]) > 0
+            row_of_span = np.empty(len(spans), dtype=np.int64)
+            row_of_span[one] = spans[one, 0]
+            row_of_span[~one] = len(bp) + 1 + np.arange(len(multi))
+            rows = np.vstack([cover, union]) if len(multi) else cover
+            cell = np.concatenate([[0], row_of_span[inv], [len(bp)]])
+            grid_lo[f], grid_scale[f] = g0, scale
+            grid_mask[f] = cell
+            mw = np.packbits(rows, axis=1, bitorder="little").view("<u8")
+            points.append(bp)
+            masks.append(mw.astype(np.uint64).ravel())
+            pstart.append(pstart[-1] + len(bp))
+            mstart.append(mstart[-1] + mw.size)
+    return {
+        "filter_dims": dims,
+        "filter_words": words,
+        "filter_start": np.array(pstart, dtype=np.int64),
+        "filter_points": np.concatenate(points) if points else np.zeros(0),
+        "mask_start": np.array(mstart, dtype=np.int64),
+        "masks": np.concatenate(masks) if masks else np.zeros(0, dtype=np.uint64),
+        "grid_lo": grid_lo,
+        "grid_scale": grid_scale,
+        "grid_mask": grid_mask,
+    }
+
+
+def certify_disjoint(A, b, offsets, lower, upper, pairs, shrink):
+    """Certify, for each pair (i, j), that no point really inside region i is deep inside j.
+
+    "Really inside i": ``A_i θ <= b_i + 1e-12`` (the rule of :func:`choose_region`); "deep
+    inside j": ``A_j θ <= b_j + 1e-12 - shrink`` (scaled units; ``shrink`` is a number or one
+    per row of the partition). Regions of a partition have
+    disjoint interiors, so this holds for every pair with ``shrink`` above the overlap left by
+    rounding; the certificate makes a search that stops at the first region a state is deep
+    inside exact without that assumption.
+
+    Each pair is one LP, max t s.t. ``A_i θ̃ + t <= b_i'``, ``A_j θ̃ + t <= b_j' - shrink``,
+    ``t >= -1``, in the box (daqp, then non-negative least squares on its active rows for
+    accurate multipliers); weak duality bounds t by ``λ⁺ · c + Σ |residual| z_max`` for any
+    ``λ⁺ >= 0``, and the pair is certified when that bound is negative.
+
+    Parameters
+    ----------
+    A, b, offsets, lower, upper : the partition's rows and box (see :func:`locate_all`).
+    pairs : ndarray of int, shape (n_pairs, 2)
+    shrink : float or ndarray, shape (total_rows,)
+
+    Returns
+    -------
+    ndarray of bool, shape (n_pairs,)
+    """
+    import daqp
+    from scipy.optimize import nnls
+
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    ctr, hw = 0.5 * (upper + lower), 0.5 * (upper - lower)
+    n = A.shape[1]
+    As, bs = A * hw, b - A @ ctr + _TIE
+    eye = np.eye(n)
+    box = np.hstack([np.vstack([eye, -eye]), np.zeros((2 * n, 1))])
+    zmax = np.append(np.full(n, 1.0 + 1e-6), 3.0)  # |θ̃_j| and |t| over the feasible set
+    tmin = np.zeros((1, n + 1))
+    tmin[0, n] = -1.0
+    obj = np.zeros(n + 1)
+    obj[n] = -1.0  # daqp minimises: -t
+    shrink = np.broadcast_to(np.asarray(shrink, dtype=float), b.shape)
+    out = np.zeros(len(pairs), dtype=bool)
+    for q, (i, j) in enumerate(np.asarray(pairs, dtype=np.int64)):
+        ri = slice(offsets[i], offsets[i + 1])
+        rj = slice(offsets[j], offsets[j + 1])
+        M = np.vstack([np.hstack([As[ri], np.ones((ri.stop - ri.start, 1))]),
+                       np.hstack([As[rj], np.ones((rj.stop - rj.start, 1))]), box, tmin])
+        c = np.concatenate([bs[ri], bs[rj] - shrink[rj], np.full(2 * n, 1.0 + 1e-6), [1.0]])
+        k = len(c)
+        z, _, flag, info = daqp.solve(np.zeros((n + 1, n + 1)), obj, M, c, np.full(k, -1e30),
+                                      np.zeros(k, dtype=np.int32), eps_prox=1e-2)
+        if flag != 1:
+            continue
+        e_t = -obj
+        lams = [np.maximum(info["lam"], 0.0)]
+        act = np.flatnonzero(c - M @ z <= 1e-7)
+        if len(act):
+            lam_a, _ = nnls(M[act].T, e_t)
+            full = np.zeros(k)
+            full[act] = lam_a
+            lams.append(full)
+        for lam in lams:
+            res = e_t - M.T @ lam
+            bound = lam @ c + np.abs(res) @ zmax
+            if bound + 1e-12 * (1.0 + np.abs(lam) @ np.abs(c)) < 0.0:
+                out[q] = True
+                break
+    return out

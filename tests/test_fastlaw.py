@@ -1,11 +1,20 @@
-"""FastLaw (dipctl.fastlaw) gives the same u0 and region as Partition.evaluate / locate."""
+"""FastLaw (dipctl.fastlaw) gives the same u0 and region as Partition.evaluate / locate.
+
+Both paths (one block for small partitions, the oblique tree for large ones; forced on small
+partitions here), one state and batches, at states where a wrong search fails first: on shared
+facets (the lowest index wins), just outside facets (the nearest region within tol), on the
+tree's split hyperplanes, in gaps, outside the box, non-finite.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 from cases import random_partition
 
+from dipctl import fastlaw
 from dipctl.explicit import build_partition
 from dipctl.fastlaw import FastLaw
 from dipctl.scenario import load_scenario
@@ -17,6 +26,10 @@ def study_partition(tmp_path_factory):
     return build_partition(sc, cache_dir=tmp_path_factory.mktemp("cache")).partition
 
 
+@pytest.fixture(scope="module")
+def random_parts():
+    return {seed: random_partition(seed) for seed in (0, 1, 2)}
+
 
 def states(p, n, seed=1, widen=1.1):
     """Random states in the box widened by 10 % (some outside the partition) plus region
@@ -25,6 +38,30 @@ def states(p, n, seed=1, widen=1.1):
     mid, hw = 0.5 * (p.upper + p.lower), 0.5 * (p.upper - p.lower)
     X = mid + hw * rng.uniform(-widen, widen, (n, p.ntheta))
     return np.vstack([X, p.chebyshev_centre, p.lower, p.upper])
+
+
+def facet_points(p, push=0.0):
+    """Each region's Chebyshev centre projected on each of its facets, moved outwards by
+    ``push`` (scaled units: 0.5 tol lands where only the nearest-region rule holds it)."""
+    pts = []
+    for i in range(p.n_regions):
+        c = p.chebyshev_centre[i]
+        for r in range(p.offsets[i], p.offsets[i + 1]):
+            a = p.A[r]
+            pts.append(c + (p.b[r] - a @ c + push) / (a @ a) * a)
+    return np.array(pts)
+
+
+def split_points(law, p, n, seed=0):
+    """Random states moved onto the tree's split hyperplanes (y == split value)."""
+    tree = law._tree
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(p.lower, p.upper, (n, p.ntheta))
+    inner = np.flatnonzero(tree.split_dim >= 0)
+    for x, node in zip(X, rng.choice(inner, n), strict=True):
+        d = tree.directions[tree.split_dim[node]]
+        x += (tree.split_val[node] - d @ x) / (d @ d) * d
+    return X
 
 
 def check_same(p, law, X):
@@ -49,76 +86,114 @@ def test_study_partition_matches(study_partition):
 
 
 def test_study_partition_tree_path_matches(study_partition):
-    # Force the k-d tree path on the small partition: same answers.
+    # Force the tree path on the small partition: same answers.
     p = study_partition
-    law = FastLaw.from_partition(p, single_block_rows=0)
-    assert law.uses_tree
-    check_same(p, law, states(p, 3000))
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_random_partitions_match(seed):
-    p = random_partition(seed)
-    assert p.n_regions > 5
-    for law in (FastLaw.from_partition(p),
-                FastLaw.from_partition(p, single_block_rows=0)):
-        check_same(p, law, states(p, 3000, seed=seed))
-
-
-def test_points_on_facets(study_partition):
-    # Points projected from each region's Chebyshev centre onto each of its facets: most lie on
-    # a facet shared with a neighbour (both contain them; the lowest index wins), some in the
-    # tolerance band of a neighbour only (the region really containing them wins).
-    p = study_partition
-    law = FastLaw.from_partition(p)
-    pts = []
-    for i in range(p.n_regions):
-        c = p.chebyshev_centre[i]
-        for r in range(p.offsets[i], p.offsets[i + 1]):
-            a = p.A[r]
-            pts.append(c + (p.b[r] - a @ c) / (a @ a) * a)
-    X = np.array(pts)
-    shared = 0
-    for x in X:
-        inside = [j for j in range(p.n_regions)
-                  if (p.b[p.offsets[j]:p.offsets[j + 1]]
-                      - p.A[p.offsets[j]:p.offsets[j + 1]] @ x).min() >= -p.tol]
-        shared += len(inside) > 1
-    assert shared > 10
-    check_same(p, law, X)
-
-
-def test_empty_and_outside():
-    p = random_partition(0)
-    law = FastLaw.from_partition(p)
-    far = np.full(p.ntheta, 10.0)
-    assert np.isnan(law.u0(far)) and law.locate(far) == -1
-    assert np.isnan(law.u0(np.full(p.ntheta, np.nan)))
-    assert law.locate(np.full(p.ntheta, np.nan)) == -1
-    bad = np.zeros((3, p.ntheta))
-    bad[0, 0], bad[1, 1], bad[2, 2] = np.nan, np.inf, 1e300
-    idx, u = law.locate_u0_batch(bad)
-    np.testing.assert_array_equal(idx, -1)
-    assert np.isnan(u).all()
-    assert law.u0_batch(np.zeros((0, p.ntheta))).shape == (0,)
-    with pytest.raises(ValueError):
-        law.u0_batch(np.zeros((3, p.ntheta + 1)))
-
-
-def test_two_stage_search_matches(study_partition, monkeypatch):
-    # Big blocks search one state in two stages; force it on small partitions.
-    from dipctl import fastlaw
-
-    monkeypatch.setattr(fastlaw, "_TWO_STAGE_ROWS", 0)
-    for p in (study_partition, random_partition(1)):
-        law = FastLaw.from_partition(p)
-        assert law._blocks[0].two_stage
+    for options in ({}, {"leaf_size": 2}):
+        law = FastLaw.from_partition(p, single_block_rows=0, tree_options=options)
+        assert law.uses_tree
         check_same(p, law, states(p, 2000))
 
 
-def test_big_tree_falls_back_to_one_block(monkeypatch):
-    # When the tree leaves' copies would be too big, one block is used; same answers.
-    p = random_partition(2)
-    law = FastLaw.from_partition(p, single_block_rows=0, max_tree_bytes=0)
-    assert not law.uses_tree and law._blocks[0].exact is not None
-    check_same(p, law, states(p, 2000))
+# (partition seed, tree options): the default tree, a deep one, one leaf (masks of several
+# words), one filter per leaf (many survivors).
+TREES = [(0, None), (0, {"leaf_size": 4}), (1, {"leaf_size": 10**6}),
+         (1, {"n_filter": 1, "leaf_size": 16}), (2, None)]
+
+
+@pytest.mark.parametrize(("seed", "options"), TREES)
+def test_random_partitions_match(random_parts, seed, options):
+    p = random_parts[seed]
+    assert p.n_regions > 100
+    law = FastLaw.from_partition(p, single_block_rows=0, tree_options=options)
+    assert law.uses_tree
+    check_same(p, law, states(p, 1500, seed=seed))
+
+
+def test_points_on_facets(study_partition, random_parts):
+    # Points on facets: most lie on a facet shared with a neighbour (both contain them; the
+    # lowest index wins), some in the tolerance band of a neighbour only (the region really
+    # containing them wins).
+    p = study_partition
+    X = facet_points(p)
+    shared = (np.minimum.reduceat(p.b[:, None] - p.A @ X.T, p.offsets[:-1], axis=0)
+              >= -p.tol).sum(axis=0) > 1
+    assert shared.sum() > 10
+    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=0)):
+        check_same(p, law, X)
+    q = random_parts[1]
+    check_same(q, FastLaw.from_partition(q, tree_options={"leaf_size": 4}), facet_points(q))
+
+
+@pytest.mark.parametrize("push", [0.5, 3.0])
+def test_points_just_outside_facets(study_partition, random_parts, push):
+    # Half a tol beyond a facet without a neighbour (a box face, a gap) only the nearest-region
+    # rule holds the state; three tol beyond, nothing does.
+    for p in (study_partition, random_parts[0]):
+        X = facet_points(p, push * p.tol)
+        if push < 1:  # (some projections fall beyond the facet's own edges)
+            assert (np.asarray(p.locate(X)) >= 0).mean() > 0.8
+        for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=0)):
+            check_same(p, law, X)
+
+
+def test_points_on_tree_splits(random_parts):
+    p = random_parts[2]
+    law = FastLaw.from_partition(p, tree_options={"leaf_size": 4})
+    check_same(p, law, split_points(law, p, 2000))
+
+
+def test_empty_and_outside(random_parts):
+    p = random_parts[0]
+    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=10**9)):
+        far = np.full(p.ntheta, 10.0)
+        assert np.isnan(law.u0(far)) and law.locate(far) == -1
+        assert np.isnan(law.u0(np.full(p.ntheta, np.nan)))
+        with np.errstate(invalid="ignore"):  # (inf * 0 in the products)
+            assert np.isnan(law.u0(np.full(p.ntheta, np.inf)))
+        assert law.locate(np.full(p.ntheta, np.nan)) == -1
+        bad = np.zeros((5, p.ntheta))
+        bad[0, 0], bad[1, 1], bad[2, 2], bad[3, 0], bad[4] = np.nan, np.inf, 1e300, -np.inf, 1e30
+        idx, u = law.locate_u0_batch(bad)
+        np.testing.assert_array_equal(idx, -1)
+        assert np.isnan(u).all()
+        assert law.u0_batch(np.zeros((0, p.ntheta))).shape == (0,)
+        with pytest.raises(ValueError):
+            law.u0_batch(np.zeros((3, p.ntheta + 1)))
+
+
+def test_batches_in_chunks(study_partition, random_parts, monkeypatch):
+    # Chunking of long batches does not change anything.
+    monkeypatch.setattr(fastlaw._SmallBatch, "chunk", 100)
+    monkeypatch.setattr(fastlaw._TreeBatch, "chunk", 100)
+    for p in (study_partition, random_parts[1]):
+        law = FastLaw.from_partition(p)
+        X = states(p, 700)
+        np.testing.assert_array_equal(law.locate_batch(X), p.locate(X))
+
+
+def test_overlapping_regions_keep_the_lowest_index(study_partition, random_parts):
+    # Widen a low region into a higher neighbour (0.01 beyond their shared facet): the states
+    # in the overlap belong to the low region. The searches that settle a state at the first
+    # region it is deep inside must not use the higher one there (its certificate fails).
+    for p, kw in ((study_partition, {}), (random_parts[2], {"tree_options": {"leaf_size": 8}})):
+        X0 = facet_points(p)
+        holders = np.asarray(p.locate(X0))
+        row_region = np.repeat(np.arange(p.n_regions), np.diff(p.offsets))
+        # facet points of low regions on a facet shared with a higher region
+        rng = np.random.default_rng(0)
+        for r in rng.permutation(len(X0)):
+            x = X0[r] + 0.005 * p.A[r] / (p.A[r] @ p.A[r])  # into the neighbour
+            other = p.locate(x)
+            if other > row_region[r] and holders[r] == row_region[r]:
+                break
+        b = p.b.copy()
+        b[r] += 0.01  # region row_region[r] now reaches 0.01 into `other`
+        q = dataclasses.replace(p, b=b, _cache={})
+        X = x + 0.002 * np.random.default_rng(1).standard_normal((200, p.ntheta)) * (
+            0.5 * (p.upper - p.lower))
+        X = np.vstack([X, x])
+        ref = np.asarray(q.locate(X))
+        assert (ref == row_region[r]).sum() > 20  # the overlap is really there
+        law = FastLaw.from_partition(q, **kw)
+        check_same(q, law, X)
+        check_same(q, law, states(q, 300))
