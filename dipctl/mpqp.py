@@ -1298,7 +1298,7 @@ class _Pool:
     ``_Pool.used`` is the number of processes the last build used."""
 
     #: Rounds with fewer candidates than this run in-process.
-    MIN_BATCH = 48
+    MIN_BATCH = 256
     used = 1
 
     def __init__(self, workers):
