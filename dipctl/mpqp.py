@@ -116,6 +116,8 @@ _LP_FUZZ = 3e-6
 _REDUNDANCY_SLOP = 1e-6
 #: Rows in the small LP that decides most thin candidates (see _candidate).
 _SUBSET_ROWS = 24
+#: Rays per parameter dimension shot from each kept region's Chebyshev centre (facet certificates).
+_RAYS_PER_DIM = 64
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
@@ -1236,7 +1238,7 @@ def _solve(
     t_explore = time.perf_counter()
     if seeds:
         _TASK.update(nrm=nrm, tol=tol, qp=(H, F, G, W, S, c),
-                     rays=np.random.default_rng(12345).standard_normal((n, 64 * n)))
+                     rays=np.random.default_rng(12345).standard_normal((n, _RAYS_PER_DIM * n)))
         try:
             with _Pool(workers) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
