@@ -20,11 +20,12 @@ Every path below gives that answer exactly, up to floating-point rounding of the
    as ``uint64``, each region is ``P / 8`` words, all zero exactly when the region contains
    θ; ``argmin`` over the OR-ed words gives the lowest such region (``argmin`` returns the
    first minimum). When none really contains θ, the second rule is computed exactly.
-3. *Batches* (:class:`_SmallBatch`): the regions most likely to hold a state are tried first,
-   a few per matrix product, in float32 with a bound on its rounding; a state surely deep
-   inside one of them is settled there, which is exact because a region is tried only when
-   no lower region can reach into it (:func:`dipctl.regions.certify_disjoint`). The few
-   states left go through the block's exact search.
+3. *Batches* (:class:`_SmallBatch`): the regions most likely to hold a state (sampled
+   uniformly in the box) are tried first, a few per matrix product, in float32 with a bound
+   on its rounding; a state surely deep inside one of them is settled there, which is exact
+   because a region is tried only when no lower region can reach into it
+   (:func:`dipctl.regions.certify_disjoint`). The few states left go through the block's
+   exact search.
 
 **Large partitions** use the partition's :class:`dipctl.regions.HyperplaneTree` (oblique
 splits along facet normals, then per-leaf interval filters that leave ~2 candidate regions of
@@ -35,10 +36,10 @@ hundreds):
    regions in ascending order, each checked with one matvec of its own rows (and its u0 row),
    the first that really contains x wins; if none, the second rule over the survivors (which
    include every region within tol).
-5. *Batches* (:class:`_TreeBatch`): the same, vectorised: the walk level by level for all
-   states, per leaf an ordered first pass (as in 3.) and the filters by grid look-up, then the
-   surviving (state, region) pairs checked region by region in float32 with the rounding
-   bound (float64 where undecided).
+5. *Batches* (:class:`_TreeBatch`): first the ordered pass of 3. over the most likely
+   regions, then for the other states the same as 4., vectorised: the walk level by level,
+   the filters by grid look-up, the surviving (state, region) pairs checked region by region
+   in float32 with the rounding bound (float64 where undecided).
 
 The single-state methods write into buffers owned by the object, so one ``FastLaw`` must not
 be used from several threads at once (make one per thread with :meth:`FastLaw.from_partition`;
@@ -64,8 +65,6 @@ _greater = np.greater
 _SINGLE_BLOCK_ROWS = 1024
 #: Slack above -_TIE counts as really inside (the rule of dipctl.regions.choose_region).
 _TIE = getattr(_regions, "_TIE", 1e-12)
-#: States per chunk in the batched evaluation: about this many row values at once (a few MB).
-_BATCH_ENTRIES = 600_000
 #: States per chunk in the batched tree path (bounds the memory).
 _BATCH_STATES = 200_000
 #: States per chunk in the batched search of small partitions (arrays stay in cache).
@@ -73,7 +72,9 @@ _SMALL_CHUNK = 16_384
 #: Relative bound (twice float32's worst case) used for the float32 passes.
 _F32_EPS = 1e-6
 #: "Deep inside" a region (ordered search): every slack above this (scaled units) beyond _TIE.
-_DEEP = 1e-6
+#: Above the overlap rounding leaves between neighbours (measured up to ~1e-6 on the
+#: cart-bounded problems), so that their certificates hold.
+_DEEP = 1e-5
 #: Random states (uniform in the box) that rank the regions by how often they hold a state.
 _SAMPLES = 20_000
 
@@ -388,6 +389,7 @@ class FastLaw:
         self._nan = float("nan")
         self._partition = p
         self._batch = None
+        self._shared = not tree_options
         self.uses_tree = False
         self._blocks: list[_Block] = []
         self._fb = None
@@ -618,10 +620,19 @@ class FastLaw:
         """The batched search (built on first use: it samples the partition and certifies
         pairs of regions, which one-state use does not need)."""
         if self._batch is None:
-            if self.uses_tree:
+            # Kept in the partition's cache like the tree (it holds no buffers: several
+            # FastLaws of one partition, in several threads, share it), unless the tree is a
+            # custom one.
+            cache = getattr(self._partition, "_cache", None)
+            key = "fastlaw_tree_batch" if self.uses_tree else "fastlaw_small_batch"
+            if self._shared and cache is not None and key in cache:
+                self._batch = cache[key]
+            elif self.uses_tree:
                 self._batch = _TreeBatch(self._partition, self._tree)
             else:
                 self._batch = _SmallBatch(self._partition, self._blocks[0])
+            if self._shared and cache is not None:
+                cache[key] = self._batch
         return self._batch
 
     def u0_batch(self, X) -> np.ndarray:
@@ -649,14 +660,18 @@ class FastLaw:
 class _RegionChecks:
     """Every region's rows for batched exact checks.
 
-    Rows are padded to a multiple of 8 per region (``0 · θ <= +inf``), so that the violations
-    of a state are whole 64-bit words. The products go through float32 (float64 GEMM with 6
-    columns is 3-6x slower here) against thresholds moved by ``eps``, a bound on float32's
-    rounding: ``8 u sum_j |a_j| |x_j|`` for the conversions, products and sum (``u = 2^-24``)
-    plus the threshold's own rounding; twice that is used, for ``|x_j| <= xlim_j`` (twice the
-    box). A row is surely satisfied when ``A x <= bt - eps`` in float32 and surely violated when
-    ``A x > bt + eps`` (``bt = b + 1e-12``); states in between, or outside xlim, are checked in
-    float64.
+    Rows are padded to a multiple of 8 per region (``0 · θ <= +inf``), so that a state's
+    row flags are whole 64-bit words. The products go through float32 (float64 GEMM with 6
+    columns is 3-6x slower here), with ``eps``, a bound on float32's rounding: ``8 u sum_j
+    |a_j| |x_j|`` for the conversions, products and sum (``u = 2^-24``) plus the threshold's
+    and the subtraction's rounding; twice that is used, for ``|x_j| <= xlim_j`` (twice the
+    box). A row is surely satisfied when ``A x - bt <= -eps`` in float32 and surely violated
+    when ``A x - bt > eps`` (``bt = b + 1e-12``); states in between, or outside xlim, are
+    checked in float64.
+
+    Per region r: ``AT[r]``, ``bt[r]`` (float64, (ntheta, P), (P,)), ``AT32[r]``, ``bt32[r]``,
+    ``eps[r]`` (its largest row bound), ``hi32[r] = bt + eps`` and ``deep32[r] = bt - _DEEP -
+    eps`` (per row), ``W[r] = P / 8``.
     """
 
     def __init__(self, p, inbox=False):
@@ -668,8 +683,9 @@ class _RegionChecks:
         # the whole box are left out (fewer rows, often one word per region).
         keep = ~_face_rows(p) if inbox else np.ones(len(p.b), dtype=bool)
         self.kept = keep
-        self.AT, self.bt, self.AT32, self.lo32, self.hi32, self.deep32, self.W = (
-            [], [], [], [], [], [], [])
+        self.AT, self.bt, self.AT32, self.bt32, self.eps = [], [], [], [], []
+        self.hi32, self.deep32, self.W = [], [], []
+        self.tol32 = np.float32(p.tol)
         for r in range(int(p.n_regions)):
             rows = np.arange(off[r], off[r + 1])[keep[off[r] : off[r + 1]]]
             k = len(rows)
@@ -682,8 +698,9 @@ class _RegionChecks:
             self.AT.append(AT)
             self.bt.append(bt)
             self.AT32.append(AT.astype(np.float32))
+            self.bt32.append(bt.astype(np.float32))
+            self.eps.append(np.float32(1.01 * eps.max(initial=0.0)))
             with np.errstate(invalid="ignore"):  # (inf - inf on padding rows: inf)
-                self.lo32.append((bt - eps).astype(np.float32))
                 self.hi32.append((bt + eps).astype(np.float32))
                 self.deep32.append((bt - _DEEP - eps).astype(np.float32))
             self.W.append(P // 8)
@@ -707,69 +724,181 @@ class _RegionChecks:
         return w.any(axis=1)
 
     def inside(self, r, X, X32, st, near):
-        """Which of the states ``st`` region r really contains (``A x <= b + 1e-12``): (n_r,)
-        bool. X (n, ntheta) float64, X32 its float32 copy, near = self.near(X)."""
+        """Which of the states ``st`` region r really contains (``A x <= b + 1e-12``), and
+        which it surely does not hold within tol either (a row violated by more than tol):
+        (n_r,) bool, (n_r,) bool. X (n, ntheta) float64, X32 its float32 copy, near =
+        self.near(X)."""
         S = X32[st] @ self.AT32[r]  # (n_r, P)
-        W = self.W[r]
-        inside = ~self._any(S > self.lo32[r], W)  # no row possibly violated
-        out = self._any(S > self.hi32[r], W)  # some row surely violated
+        S -= self.bt32[r]
+        m = S.max(axis=1)  # largest violation, float32 (NaN: undecided)
+        e = self.eps[r]  # (with the subtraction's rounding, still within eps)
+        inside = m <= -e  # every row surely satisfied
+        out = m > e  # some row surely violated
+        beyond = (m > self.tol32 + e) & near[st]  # ... by more than tol
         redo = np.flatnonzero(~(inside | out) | ~near[st])
         if len(redo):
             with np.errstate(over="ignore", invalid="ignore"):
                 inside[redo] = ((X[st[redo]] @ self.AT[r]) <= self.bt[r]).all(axis=1)
-        return inside
+        return inside, beyond
 
 
-def _ordered_search(checks, X32, g, top, idx):
-    """Try the regions ``top`` one after another (most likely first) on the states ``g``.
+class _OrderedGroups:
+    """Regions tried one group after another, most likely first, on states inside the box.
 
-    A state surely *deep* inside region r (every slack above ``_DEEP``, in float32 with the
-    rounding bound) is settled as r, which is exact because r is listed in ``top`` only when
-    no lower region that could hold the state reaches that deep into r
-    (:func:`dipctl.regions.certify_disjoint`); a state surely outside r goes on to the next
-    region; any other state (near r's boundary, or undecided) is left for the full search.
-
-    Parameters
-    ----------
-    checks : _RegionChecks
-    X32 : ndarray of float32, shape (n, ntheta)
-    g : ndarray of int, shape (n_g,)
-        States to try (all within checks.xlim).
-    top : list of int
-    idx : ndarray of int64, shape (n,)
-        Written for the settled states.
-
-    Returns
-    -------
-    ndarray of int: the states not settled.
+    A state surely *deep* inside a region (every slack above ``_DEEP``: float32 with the
+    rounding bound of :class:`_RegionChecks`, rows that are box faces left out) is settled
+    there. That is exact because, for each region, every lower region that can hold the state
+    is certified not to reach that deep (:func:`_safe_order`), except a few that overlap it
+    (``overlaps``): a state settled in such a region that is not surely outside them is
+    handed back. The other states go on to the next group (a state near the boundary of a
+    region of one group may still be deep inside a later one: then that is its lowest region,
+    by the same certificates), and what is left at the end needs the full search. The box is
+    tested first (its faces, same rounding bound, NaN-safe through ``<=``; inside the first
+    group's product when its regions are one word each): states not surely inside it are
+    returned apart.
     """
-    rest = []
-    Xr = X32[g]
-    for r in top:
-        if not len(g):
-            break
-        S = Xr @ checks.AT32[r]
-        W = checks.W[r]
-        shallow = checks._any(S > checks.deep32[r], W)
-        out = checks._any(S > checks.hi32[r], W)
-        idx[g[~shallow]] = r
-        rest.append(g[shallow & ~out])
-        g, Xr = g[out], Xr[out]
-    rest.append(g)
-    return np.concatenate(rest)
+
+    group = 4
+    words = 8
+    full = np.uint64(0x0101010101010101)  # a word of 8 rows, all satisfied
+
+    def __init__(self, checks, regions, overlaps=None, samples=None):
+        self.checks = checks
+        self.overlaps = overlaps or {}
+        n = checks.AT32[0].shape[0] if checks.AT32 else 0
+        lower, upper = checks.lower, checks.upper
+        nb = math.ceil(2 * n / 8)  # words of box faces
+        box_AT = np.zeros((n, 8 * nb), dtype=np.float32)
+        box_AT[:, :n] = np.eye(n)
+        box_AT[:, n : 2 * n] = -np.eye(n)
+        eps = _F32_EPS * (checks.xlim + np.maximum(np.abs(lower), np.abs(upper)))
+        box_deep = np.full(8 * nb, np.inf, dtype=np.float32)
+        box_deep[:n] = upper - eps
+        box_deep[n : 2 * n] = -lower - eps
+        self.box = (box_AT, box_deep)
+        # Groups in order, each region padded to its group's words: at most `group` regions
+        # and `words` words per group, so that a long region does not pad the short ones
+        # (any order is exact: each settled state is deep inside a region certified for it).
+        split, cur = [], []
+        for r in regions:
+            if cur and (len(cur) >= self.group
+                        or max(checks.W[q] for q in cur + [r]) * (len(cur) + 1) > self.words):
+                split.append(cur)
+                cur = []
+            cur.append(r)
+        split.append(cur)
+        self.groups = []  # (regions, AT32 (n, 8 W k [+ box]), deep32, k, W)
+        for s, rs in enumerate(split):
+            W = max([checks.W[r] for r in rs], default=1)
+            cols, deep = [], []
+            for r in rs:
+                pad = 8 * W - checks.AT32[r].shape[1]
+                cols.append(np.pad(checks.AT32[r], ((0, 0), (0, pad))))
+                deep.append(np.pad(checks.deep32[r], (0, pad), constant_values=np.inf))
+            if s == 0 and W == 1:
+                cols.append(box_AT)
+                deep.append(box_deep)
+            self.groups.append((np.array(rs, dtype=np.int64), np.hstack(cols),
+                                np.concatenate(deep), len(rs), W))
+        self.box_in_group = bool(self.groups) and self.groups[0][4] == 1
+        # A region alone in its group with 3 or more words first tests 8 "gate" rows, the
+        # ones that reject most sample states outside it (greedy cover), and its other rows
+        # only on the states that pass: most states tried on a region are not in it.
+        self.gates = {}
+        if samples is not None:
+            S32 = samples.astype(np.float32)
+            for q, (_, AT, deep, k, W) in enumerate(self.groups):
+                if k == 1 and W >= 3 and not (q == 0 and self.box_in_group):
+                    self.gates[q] = self._gate(AT, deep, S32)
+
+    @staticmethod
+    def _gate(AT, deep, S32):
+        """(gate AT (n, 8), gate deep (8,), rest AT, rest deep) for one region's rows."""
+        viol = (S32 @ AT) > deep  # (n_samples, P): rows that keep a sample from being deep
+        alive = viol.any(axis=1)
+        gate = []
+        for _ in range(8):
+            counts = viol[alive].sum(axis=0)
+            counts[gate] = -1
+            j = int(np.argmax(counts))
+            if counts[j] <= 0:
+                break
+            gate.append(j)
+            alive &= ~viol[:, j]
+        gate += [j for j in range(AT.shape[1]) if j not in gate][: 8 - len(gate)]
+        rest = [j for j in range(AT.shape[1]) if j not in gate]
+        P = 8 * math.ceil(max(len(rest), 1) / 8)
+        rAT = np.zeros((AT.shape[0], P), dtype=np.float32)
+        rdeep = np.full(P, np.inf, dtype=np.float32)
+        rAT[:, : len(rest)] = AT[:, rest]
+        rdeep[: len(rest)] = deep[rest]
+        return AT[:, gate].copy(), deep[gate].copy(), rAT, rdeep
+
+    def settle(self, X32, g, idx):
+        """Try the groups on the states ``g`` (rows of X32); write ``idx`` of the settled ones.
+
+        Returns (states left inside the box, states not surely inside the box).
+        """
+        Xr = X32[g]
+        outside = g[:0]
+        if not self.box_in_group:
+            box_AT, box_deep = self.box
+            with np.errstate(invalid="ignore"):
+                inbox = (np.less_equal(Xr @ box_AT, box_deep).view(np.uint64)
+                         == self.full).all(axis=1)
+            outside, g, Xr = g[~inbox], g[inbox], Xr[inbox]
+        for q, (rs, AT, deep, k, W) in enumerate(self.groups):
+            if not len(g):
+                break
+            if q in self.gates:
+                gAT, gdeep, rAT, rdeep = self.gates[q]
+                with np.errstate(invalid="ignore"):
+                    ok = np.less_equal(Xr @ gAT, gdeep).view(np.uint64)[:, 0] == self.full
+                    c = np.flatnonzero(ok)
+                    okr = np.less_equal(Xr[c] @ rAT, rdeep).view(np.uint64) == self.full
+                ok[c] = okr.all(axis=1)
+                ok = ok[:, None]
+            else:
+                with np.errstate(invalid="ignore"):
+                    ok = np.less_equal(Xr @ AT, deep).view(np.uint64) == self.full
+                if W > 1:
+                    ok = ok.reshape(len(g), -1, W).all(axis=2)
+            inbox = None
+            if q == 0 and self.box_in_group:
+                inbox = ok[:, k:].all(axis=1)
+                outside, ok = g[~inbox], ok[:, :k] & inbox[:, None]
+            j = ok.argmax(axis=1)
+            settled = ok[np.arange(len(g)), j]
+            for t, r in enumerate(rs.tolist()):
+                if r in self.overlaps:  # hand back what may lie in an overlapping region
+                    mine = np.flatnonzero(settled & (j == t))
+                    for i in self.overlaps[r]:
+                        S = Xr[mine] @ self.checks.AT32[i]
+                        out = self.checks._any(S > self.checks.hi32[i], self.checks.W[i])
+                        settled[mine[~out]] = False
+            idx[g[settled]] = rs[j[settled]]
+            keep = ~settled if inbox is None else ~settled & inbox
+            g, Xr = g[keep], Xr[keep]
+        return g, outside
 
 
-def _safe_order(p, checks, regions, lower_ids, bounds=None):
-    """Regions of ``regions`` (ranked) that the ordered search may settle states in.
+def _safe_order(p, checks, regions, lower_ids, bounds=None, max_overlaps=4):
+    """The regions of ``regions`` (ranked) that the ordered search may settle states in, and
+    for each the lower regions that may reach into it.
 
-    Region r is safe when, for every region i < r in ``lower_ids(r)`` (the regions that can
-    hold a state where r is tried), no state really inside i is deep inside r: certified
-    cheaply when the certified intervals of i and r are disjoint along some direction
-    (``bounds = (lo, hi)``, (n_regions, m)), else by an LP (certify_disjoint).
+    For every region i < r in ``lower_ids(r)`` (the regions that can hold a state where r is
+    tried), the pair is certified when no state really inside i is deep inside r: cheaply when
+    the certified intervals of i and r are disjoint along some direction (``bounds = (lo,
+    hi)``, (n_regions, m)), else by an LP (:func:`dipctl.regions.certify_disjoint`). The pairs
+    that fail are real overlaps (the cart-bounded partitions have a few, of 1e-5 to 3e-4 in
+    scaled units) or too close to call; a region with more than ``max_overlaps`` of them is
+    left out.
+
+    Returns (regions kept, in order; {region: [lower regions it must be checked against]}).
     """
     pairs = sorted({(int(i), int(r)) for r in regions for i in lower_ids(r) if i < r})
     if not pairs:
-        return list(regions)
+        return list(regions), {}
     pairs = np.array(pairs, dtype=np.int64)
     ok = np.zeros(len(pairs), dtype=bool)
     if bounds is not None:
@@ -781,27 +910,25 @@ def _safe_order(p, checks, regions, lower_ids, bounds=None):
         # (only the rows the checks test are shrunk: box faces hold for states in the box)
         ok[rest] = _regions.certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper,
                                              pairs[rest], _DEEP * checks.kept)
-    unsafe = set(pairs[~ok, 1].tolist())
-    return [r for r in regions if r not in unsafe]
+    overlaps = {}
+    for i, r in pairs[~ok].tolist():
+        overlaps.setdefault(r, []).append(i)
+    kept = [r for r in regions if len(overlaps.get(r, ())) <= max_overlaps]
+    return kept, {r: overlaps[r] for r in kept if r in overlaps}
 
 
 class _SmallBatch:
     """Batched search of a partition small enough for one block (no tree).
 
     Ranked by how often they hold a random state (uniform in the box), the regions are tried
-    a few at a time, most likely first (float32, only the rows that are not box faces): on
-    the study's 19 regions two regions hold 80 % of the box, so nearly every state is settled
-    by the first matrix product, of 32 rows instead of 152. A state surely *deep* inside a
-    region (every slack above ``_DEEP``, float32 with the rounding bound) is settled there,
-    which is exact because a region is tried only when no lower region reaches that deep into
-    it (:func:`dipctl.regions.certify_disjoint`); a state surely outside every region of a
-    group goes on to the next group. The first group also tests the box (its faces, float32
-    with the same bound, NaN-safe): states not surely inside the box, near a region's
-    boundary, or in no region go through the block's exact search.
+    a few at a time, most likely first (:class:`_OrderedGroups`, float32, only the rows that
+    are not box faces): on the study's 19 regions two regions hold 80 % of the box, so nearly
+    every state is settled by the first matrix product, of 32 rows instead of 152. The states
+    left (near a region's boundary, in no region, outside the box, non-finite) go through the
+    block's exact search.
     """
 
     chunk = _SMALL_CHUNK
-    group = 4
 
     def __init__(self, p, block):
         self.block = block
@@ -813,63 +940,21 @@ class _SmallBatch:
         j, _ = block.first_batch(S)
         counts = np.bincount(block.ids[j[j >= 0]], minlength=int(p.n_regions))
         ranked = [int(r) for r in np.argsort(-counts, kind="stable") if counts[r] > 0]
-        top = _safe_order(p, checks, ranked, lambda r: range(r))
-        # The box faces as one-word "regions" (thresholds moved by eps), appended to the
-        # first group.
-        n = p.ntheta
-        lower, upper = checks.lower, checks.upper
-        nb = math.ceil(2 * n / 8)  # words of box faces (as nb one-word "regions")
-        box_AT = np.zeros((n, 8 * nb), dtype=np.float32)
-        box_AT[:, :n] = np.eye(n)
-        box_AT[:, n : 2 * n] = -np.eye(n)
-        eps = _F32_EPS * (checks.xlim + np.maximum(np.abs(lower), np.abs(upper)))
-        box_deep = np.full(box_AT.shape[1], np.inf, dtype=np.float32)
-        box_deep[:n] = upper - eps
-        box_deep[n : 2 * n] = -lower - eps
-        # Only regions with at most 8 rows left (one word) are grouped; the others are not
-        # tried (their states go through the exact search).
-        top = [r for r in top if checks.W[r] == 1]
-        self.groups = []
-        for s in range(0, len(top), self.group):
-            rs = top[s : s + self.group]
-            cols = [checks.AT32[r] for r in rs]
-            deep = [checks.deep32[r] for r in rs]
-            if s == 0:
-                cols.append(box_AT)
-                deep.append(box_deep)
-            self.groups.append((np.array(rs), np.hstack(cols), np.concatenate(deep), len(rs)))
-        self.top = top
+        self.top, overlaps = _safe_order(p, checks, ranked, lambda r: range(r))
+        self.ordered = _OrderedGroups(checks, self.top, overlaps, S)
 
     def locate_u0(self, X):
         """Region index and u0 of every state: (n, ntheta) -> (n,), (n,)."""
         n = X.shape[0]
         idx = np.full(n, -1, dtype=np.int64)
-        g = np.arange(n)
         with np.errstate(over="ignore"):  # (|x| > 3e38: inf, not inside the box)
-            Xr = X.astype(np.float32)
-        outside = None
-        full = np.uint64(0x0101010101010101)  # a word of 8 rows, all satisfied
-        for q, (rs, AT, deep, k) in enumerate(self.groups):
-            if not len(g):
-                break
-            # "<=" rather than ">": NaN (from a NaN or inf state) is never deep inside.
-            with np.errstate(invalid="ignore"):
-                ok = np.less_equal(Xr @ AT, deep).view(np.uint64) == full  # (n_g, k [+ box])
-            if q == 0:
-                inbox = ok[:, k:].all(axis=1)
-                outside, ok = g[~inbox], ok[:, :k] & inbox[:, None]
-            j = ok.argmax(axis=1)
-            settled = ok[np.arange(len(g)), j]
-            idx[g[settled]] = rs[j[settled]]
-            # The others go on (a state near the boundary of a region of this group may still
-            # be deep inside a later one: then that is its lowest region, by the certificate).
-            keep = ~settled if q else ~settled & inbox
-            g, Xr = g[keep], Xr[keep]
+            X32 = X.astype(np.float32)
+        left, outside = self.ordered.settle(X32, np.arange(n), idx)
         jj = np.maximum(idx, 0)
         with np.errstate(all="ignore"):
             u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g0[jj]
-        rest = np.concatenate([g, outside]) if outside is not None else g
         u[idx < 0] = np.nan
+        rest = np.concatenate([left, outside])
         if len(rest):
             j, uu = self.block.first_batch(X[rest])
             idx[rest] = np.where(j >= 0, self.block.ids[np.maximum(j, 0)], -1)
@@ -883,17 +968,19 @@ class _SmallBatch:
 class _TreeBatch:
     """Batched search with the partition's HyperplaneTree, vectorised over states.
 
-    1. The walk, level by level for all states at once (y along split directions only;
-       leaves loop onto themselves so every state takes the same number of steps).
-    2. Per leaf (states sorted by leaf): an ordered first pass over the leaf's few regions
-       most likely to hold a state (:func:`_ordered_search`), which settles most states.
-    3. The other states: y along the leaf's filter directions, the filters by grid look-up,
-       AND-ed masks, and their set bits as (state, region) pairs.
-    4. Per region (pairs sorted by region, regions in *descending* order): the exact check;
-       a later (lower) region overwrites, so each state ends with the lowest region really
-       containing it.
+    1. An ordered first pass (:class:`_OrderedGroups`) over the regions most likely to hold
+       a state (on the cart-bounded problems 16 regions hold ~90 % of the box), with gates of
+       8 rows for the long ones: it settles most states.
+    2. The others: the walk, level by level for all states at once (y along split directions
+       only; leaves loop onto themselves so every state takes the same number of steps).
+    3. Per leaf (states sorted by leaf): y along the leaf's filter directions, the filters by
+       grid look-up, AND-ed masks, and their set bits as (state, region) pairs.
+    4. Per region (pairs sorted by region, regions in *descending* order): the exact check
+       (:meth:`_RegionChecks.inside`); a later (lower) region overwrites, so each state ends
+       with the lowest region really containing it.
     5. States with survivors but none really containing them: the nearest-within-tol rule
-       (the survivors include every region within tol), exactly.
+       (the survivors include every region within tol; those surely beyond tol are dropped
+       first), exactly.
     """
 
     chunk = _BATCH_STATES
@@ -939,35 +1026,23 @@ class _TreeBatch:
                      .reshape(-1, W)) for k in f]
             self.leaf_filters.append((DTs, shift, top, filt, full))
         self.checks = _RegionChecks(p)
-        self.top = [[] for _ in self.lists]
-        self._rank_leaves()
+        self.ordered = self._rank()
 
-    def _rank_leaves(self):
-        """Per leaf, the regions holding at least 5 % of the leaf's random states (up to 4,
-        most likely first), kept where certified safe for the ordered first pass."""
+    def _rank(self):
+        """The regions that hold at least 0.5 % of random states (uniform in the box), up to
+        16, most likely first, kept where certified safe, for the ordered first pass: on the
+        cart-bounded problems the first 8 hold ~90 % of the box."""
         p = self.p
         rng = np.random.default_rng(0)
         S = rng.uniform(p.lower, p.upper, (max(_SAMPLES, 20 * self.n_regions), p.ntheta))
-        idx = self.locate(S)
-        li = self.tree.leaf_index[self.walk(S)]
-        ok = idx >= 0
-        key = li[ok] * self.n_regions + idx[ok]
-        keys, counts = np.unique(key, return_counts=True)
-        per_leaf = np.bincount(li, minlength=len(self.lists))
-        cands = {}
-        for k, c in zip(keys.tolist(), counts.tolist(), strict=True):
-            leaf, r = divmod(k, self.n_regions)
-            if c >= max(2, 0.05 * per_leaf[leaf]):
-                cands.setdefault(leaf, []).append((-c, r))
-        wanted = {leaf: [r for _, r in sorted(v)[:4]] for leaf, v in cands.items()}
-        listed = {}  # regions that can hold a state where r is tried: r's leaves' lists
-        for leaf, rs in wanted.items():
-            for r in rs:
-                listed.setdefault(r, set()).update(self.lists[leaf].tolist())
-        safe = set(_safe_order(p, self.checks, sorted(listed), lambda r: listed[r],
-                               (self.tree.lo, self.tree.hi)))
-        for leaf, rs in wanted.items():
-            self.top[leaf] = [r for r in rs if r in safe]
+        idx = self._search(S)
+        counts = np.bincount(idx[idx >= 0], minlength=self.n_regions)
+        ranked = [int(r) for r in np.argsort(-counts, kind="stable")[:16]
+                  if counts[r] >= max(3, 0.005 * len(S))]
+        inbox = _RegionChecks(p, inbox=True)
+        top, overlaps = _safe_order(p, inbox, ranked, lambda r: range(r),
+                                    (self.tree.lo, self.tree.hi))
+        return _OrderedGroups(inbox, top, overlaps, S) if top else None
 
     def walk(self, X):
         """Leaf node of every state: (n, ntheta) -> (n,) int64."""
@@ -985,6 +1060,22 @@ class _TreeBatch:
     def locate(self, X):
         """Region of every finite state: (n, ntheta) -> (n,) int64, -1 outside."""
         n = X.shape[0]
+        if self.ordered is None:
+            return self._search(X)
+        idx = np.full(n, -1, dtype=np.int64)
+        with np.errstate(over="ignore"):  # (|x| > 3e38: inf, not inside the box)
+            X32 = X.astype(np.float32)
+        left = []
+        for s in range(0, n, _SMALL_CHUNK):  # (in pieces that keep the products in cache)
+            left += self.ordered.settle(X32, np.arange(s, min(s + _SMALL_CHUNK, n)), idx)
+        g = np.concatenate(left)
+        if len(g):
+            idx[g] = self._search(X[g])
+        return idx
+
+    def _search(self, X):
+        """Steps 2-5: region of every finite state, (n, ntheta) -> (n,) int64."""
+        n = X.shape[0]
         idx = np.full(n, -1, dtype=np.int64)
         li = self.tree.leaf_index[self.walk(X)]
         order = np.argsort(li.astype(self.leaf_key), kind="stable")
@@ -1000,12 +1091,6 @@ class _TreeBatch:
             lst = self.lists[leaf]
             if len(lst) == 0:
                 continue
-            if self.top[leaf]:
-                fast = near[g]
-                g = np.concatenate([_ordered_search(checks, X32, g[fast], self.top[leaf], idx),
-                                    g[~fast]])
-                if not len(g):
-                    continue
             DTs, shift, top, filt, full = self.leaf_filters[leaf]
             if not filt:
                 mk = np.repeat(full[None], len(g), axis=0)
@@ -1035,10 +1120,15 @@ class _TreeBatch:
         pair_state, pair_region = np.concatenate(ps), np.concatenate(pr)
         order = np.argsort(pair_region.astype(self.region_key), kind="stable")
         bounds = np.searchsorted(pair_region[order], np.arange(self.n_regions + 1))
+        beyond = np.empty(len(pair_state), dtype=bool)  # region surely not within tol
         for r in np.flatnonzero(np.diff(bounds))[::-1]:
-            st = pair_state[order[bounds[r] : bounds[r + 1]]]
-            idx[st[checks.inside(r, X, X32, st, near)]] = r
-        rare = idx[pair_state] < 0
+            at = order[bounds[r] : bounds[r + 1]]
+            st = pair_state[at]
+            inside, beyond[at] = checks.inside(r, X, X32, st, near)
+            idx[st[inside]] = r
+        # States in no region: the nearest within tol, from the survivors that may be
+        # within tol (the others cannot be chosen); none of those: -1.
+        rare = (idx[pair_state] < 0) & ~beyond
         if rare.any():
             ps, pr = pair_state[rare], pair_region[rare]
             order = np.lexsort((pr, ps))
