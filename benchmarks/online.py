@@ -1,22 +1,34 @@
 """Online cost per call of the explicit law and of online QP solvers, same states, same run.
 
-Prints one table for the study's problem (``paper-case1``: N = 150, Nu = 3, hold, |u| <= 12,
-box |cart| <= 0.5, |theta| <= 0.5, |rates| <= 2, 5, 5): microseconds per state for
+Two tables.
 
-- dipctl ``empc`` from Python, one state per call (``ExplicitMPC.evaluate``), and the raw
-  ``FastLaw.u0`` underneath it; the generic ``Partition.evaluate`` for reference;
-- dipctl batched (``FastLaw.u0_batch`` over all states, per state);
-- the exported C law (``dipctl.export_c``, compiled with ``cc -O2``; its own timing loop);
-- PPOPT's ``Solution.evaluate`` and its numba point location, if ppopt is installed
-  (``pip install -e '.[bench]'``);
-- daqp (raw ``daqp.solve`` on the condensed QP) and dipctl's online QP (proxsuite with polishing,
-  daqp as fallback: the ``mpc`` controller), on a subset of the states.
+1. **Methods**, for one scenario (default ``paper-case1``, the study's problem: N = 150,
+   Nu = 3, hold, |u| <= 12, box |cart| <= 0.5, |theta| <= 0.5, |rates| <= 2, 5, 5):
+   microseconds per state for
+
+   - dipctl ``empc`` from Python, one state per call (``ExplicitMPC.evaluate``), and the raw
+     ``FastLaw.u0`` underneath it; the generic ``Partition.evaluate`` for reference;
+   - dipctl batched (``FastLaw.u0_batch`` over all states, per state);
+   - the exported C law (``dipctl.export_c``, compiled with ``cc -O2``; its own timing loop);
+   - PPOPT's ``Solution.evaluate`` and its numba point location, if ppopt is installed
+     (``pip install -e '.[bench]'``);
+   - daqp (raw ``daqp.solve`` on the condensed QP) and dipctl's online QP (proxsuite with
+     polishing, daqp as fallback: the ``mpc`` controller), on a subset of the states.
+
+2. **FastLaw by partition size**: the scenario's partition, ``study-like`` (195 regions: wedges
+   that all meet near the origin) and the cart-bounded problem (|cart_k| <= 0.5 on the first K
+   predicted steps, hard, Nu = 3, tol 1e-6: K = 20 gives ~800 regions, K = 40 ~4500, most of
+   them slivers), built once and kept in the region cache: the time to precompute the law
+   (search tree and batch search), one state per call (median and mean; the mean includes the
+   states in no region, which take the exact path) and batched (``--batch-states`` states per
+   call, best of 5).
 
 Every state is drawn uniformly in the partition's box (seed 0). BLAS is limited to one thread.
 
 Usage::
 
     python benchmarks/online.py [--states 10000] [--qp-states 2000] [--scenario paper-case1]
+                                [--large-steps 20,40] [--batch-states 200000] [--markdown]
 """
 
 from __future__ import annotations
@@ -31,6 +43,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from rich.table import Table
 from threadpoolctl import threadpool_limits
 
 
@@ -110,12 +124,76 @@ def ppopt_online(problem, X):
     return rows
 
 
+def cart_bounded(steps):
+    """The cart-bounded problem: |cart_k| <= 0.5 on the first ``steps`` predicted steps."""
+    from dipctl.scenario import parse_scenario
+
+    return parse_scenario(f"name: cart-bounded-K{steps}\n"
+                          f"mpc: {{cart_bounds: [-0.5, 0.5], cart_bound_steps: {steps}, "
+                          f"cart_constraint: hard, control_horizon: 3}}\n"
+                          "regions: {tolerance: 1.0e-6, max_regions: 200000, "
+                          "time_limit: 3600}\n")
+
+
+def fastlaw_row(name, part, n_states, n_batch, load_seconds):
+    """FastLaw's precompute time, one-state and batched cost on one partition (a dict)."""
+    from dipctl.fastlaw import FastLaw
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(part.lower, part.upper, (n_states, part.ntheta))
+    Xb = rng.uniform(part.lower, part.upper, (n_batch, part.ntheta))
+    t0 = time.perf_counter()
+    law = FastLaw.from_partition(part)
+    t_law = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    law.u0_batch(Xb[:1])  # the batch search is built on first use
+    t_batch = time.perf_counter() - t0
+    med, mean = per_call(law.u0, X, warm=200)
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        law.u0_batch(Xb)
+        best = min(best, time.perf_counter() - t0)
+    inside = float(np.mean(law.locate_batch(X) >= 0))
+    st = law.stats
+    how = f"tree, {st['leaves']} leaves" if st["tree"] else "one block"
+    return {"partition": name, "regions": part.n_regions, "load_s": load_seconds,
+            "law_s": t_law, "batch_s": t_batch, "median": med, "mean": mean,
+            "batch": best / n_batch * 1e6, "inside": inside, "how": how}
+
+
+def fastlaw_sizes(args, sc_part):
+    """Rows of the partition-size table (building / loading the partitions)."""
+    from dipctl.explicit import build_partition
+    from dipctl.scenario import load_scenario
+
+    rows = [fastlaw_row(sc_part[0], sc_part[1], args.states, args.batch_states, 0.0)]
+    scenarios = [] if args.scenario == "study-like" else [load_scenario("study-like")]
+    scenarios += [cart_bounded(int(k)) for k in args.large_steps.split(",") if k.strip()
+                  and int(k) > 0]
+    for sc in scenarios:
+        print(f"building / loading {sc.name} ...", file=sys.stderr)
+        t0 = time.perf_counter()
+        res = build_partition(sc, args.cache_dir)
+        rows.append(fastlaw_row(sc.name, res.partition, args.states, args.batch_states,
+                                time.perf_counter() - t0))
+    return rows
+
+
+def fmt(v, spec):
+    return "n/a" if v is None else format(v, spec)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="paper-case1")
     ap.add_argument("--states", type=int, default=10000)
     ap.add_argument("--qp-states", type=int, default=2000)
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--large-steps", default="20",
+                    help="cart-bounded partitions to time (K, comma separated; 0: none)")
+    ap.add_argument("--batch-states", type=int, default=200_000)
+    ap.add_argument("--markdown", action="store_true", help="markdown tables (for docs)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     threadpool_limits(1)
@@ -166,17 +244,50 @@ def main(argv=None):
     mpc = online_mpc(sc)
     rows["dipctl mpc (proxsuite + polish)"] = (*per_call(mpc.evaluate, Xq), "accurate solve")
 
-    print(f"# Online cost per state: {sc.name}, {part.n_regions} regions, "
-          f"{args.states} random states in the box")
-    print(f"# machine: {platform.node()} {platform.machine()} {platform.processor() or ''} "
-          f"python {platform.python_version()}, numpy {np.__version__}, BLAS threads 1")
-    print(f"| {'method':42s} | {'median µs':>10s} | {'mean µs':>9s} | note")
-    print(f"|{'-' * 44}|{'-' * 12}|{'-' * 11}|-----")
+    sizes = fastlaw_sizes(args, (sc.name, part))
+    machine = (f"{platform.node()} {platform.machine()} {platform.processor() or ''} "
+               f"python {platform.python_version()}, numpy {np.__version__}, BLAS threads 1")
+    title = (f"Online cost per state: {sc.name}, {part.n_regions} regions, "
+             f"{args.states} random states in the box")
+    size_title = (f"FastLaw by partition size (one state: {args.states} states; batched: "
+                  f"{args.batch_states} states per call)")
+    if args.markdown:
+        print(f"# {title}\n# machine: {machine}")
+        print(f"| {'method':42s} | {'median µs':>10s} | {'mean µs':>9s} | note")
+        print(f"|{'-' * 44}|{'-' * 12}|{'-' * 11}|-----")
+        for name, (med, mean, note) in rows.items():
+            print(f"| {name:42s} | {fmt(med, '10.3f'):>10s} | {fmt(mean, '9.3f'):>9s} | {note}")
+        print(f"\n# {size_title}")
+        print("| partition | regions | in a region | precompute s (tree, batch) | one state "
+              "median µs | mean µs | batched µs/state | M states/s | search |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
+        for r in sizes:
+            print(f"| {r['partition']} | {r['regions']} | {r['inside']:.3f} | "
+                  f"{r['law_s']:.2f}, {r['batch_s']:.2f} | {r['median']:.2f} | "
+                  f"{r['mean']:.2f} | {r['batch']:.3f} | {1 / r['batch']:.2f} | {r['how']} |")
+        return rows, sizes
+    console = Console(width=None if sys.stdout.isatty() else 150)
+    table = Table(title=title, caption=machine)
+    table.add_column("method")
+    table.add_column("median µs", justify="right")
+    table.add_column("mean µs", justify="right")
+    table.add_column("note")
     for name, (med, mean, note) in rows.items():
-        m1 = f"{med:10.3f}" if med is not None else f"{'n/a':>10s}"
-        m2 = f"{mean:9.3f}" if mean is not None else f"{'n/a':>9s}"
-        print(f"| {name:42s} | {m1} | {m2} | {note}")
-    return rows
+        table.add_row(name, fmt(med, ".3f"), fmt(mean, ".3f"), note)
+    console.print(table)
+    table = Table(title=size_title, caption=machine)
+    for col, just in (("partition", "left"), ("regions", "right"), ("in a region", "right"),
+                      ("precompute s\n(tree, batch)", "right"), ("one state\nmedian µs", "right"),
+                      ("one state\nmean µs", "right"), ("batched\nµs/state", "right"),
+                      ("M states/s", "right"), ("search", "left")):
+        table.add_column(col, justify=just)
+    for r in sizes:
+        table.add_row(r["partition"], str(r["regions"]), f"{r['inside']:.3f}",
+                      f"{r['law_s']:.2f}, {r['batch_s']:.2f}", f"{r['median']:.2f}",
+                      f"{r['mean']:.2f}", f"{r['batch']:.3f}", f"{1 / r['batch']:.2f}",
+                      r["how"])
+    console.print(table)
+    return rows, sizes
 
 
 if __name__ == "__main__":

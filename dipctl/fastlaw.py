@@ -416,7 +416,6 @@ class FastLaw:
         self.uses_tree = True
         self._tree = tree
         self._A, self._b = p.A, p.b
-        self._tree_lower, self._tree_upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
         self._offsets = np.asarray(p.offsets, dtype=np.int64)
         self._D = np.ascontiguousarray(tree.directions)
         # Plain lists: a Python walk indexes lists much faster than numpy arrays.
@@ -865,10 +864,14 @@ class _OrderedGroups:
                     ok = ok.reshape(len(g), -1, W).all(axis=2)
             inbox = None
             if q == 0 and self.box_in_group:
-                inbox = ok[:, k:].all(axis=1)
-                outside, ok = g[~inbox], ok[:, :k] & inbox[:, None]
+                inbox = ok[:, k]
+                for w in range(k + 1, ok.shape[1]):
+                    inbox = inbox & ok[:, w]
+                outside, ok = g[~inbox], ok[:, :k]
             j = ok.argmax(axis=1)
             settled = ok[np.arange(len(g)), j]
+            if inbox is not None:
+                settled &= inbox
             for t, r in enumerate(rs.tolist()):
                 if r in self.overlaps:  # hand back what may lie in an overlapping region
                     mine = np.flatnonzero(settled & (j == t))
