@@ -868,6 +868,9 @@ class _OrderedGroups:
                 for w in range(k + 1, ok.shape[1]):
                     inbox = inbox & ok[:, w]
                 outside, ok = g[~inbox], ok[:, :k]
+            if not k:  # (no region to try: only the box test)
+                g, Xr = g[inbox], Xr[inbox]
+                continue
             j = ok.argmax(axis=1)
             settled = ok[np.arange(len(g)), j]
             if inbox is not None:
