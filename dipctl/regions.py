@@ -545,6 +545,10 @@ def _spread_normals(As, k):
     return np.vstack(D)
 
 
+#: Regions with more rows than this get their direction bounds from LPs, not from vertices.
+_QHULL_MAX_ROWS = 100
+
+
 def _region_vertices(As, bs, centre):
     """Vertices (k, n) of the polytope {x : As x <= bs} (Qhull; ``centre`` strictly inside)."""
     from scipy.spatial import HalfspaceIntersection
@@ -584,6 +588,10 @@ def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
         Ar, br = As[a:e], bs[a:e]
         bx = br + expand
         try:
+            if e - a > _QHULL_MAX_ROWS:
+                # Sliver-bounded regions (the cart-bound problems: ~100 facets in 6-D) have so
+                # many vertices that Qhull takes seconds each; LPs are cheaper there.
+                raise ValueError("too many rows for vertex enumeration")
             V = _region_vertices(Ar, br, centres[i])
         except Exception:  # noqa: BLE001 - qhull errors: degenerate or unbounded input
             stats["qhull_failed"] += 1
