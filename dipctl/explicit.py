@@ -140,8 +140,9 @@ class ExplicitMPC:
 
     Outside the partition the controller uses ``fallback``: ``lqr`` (u = -Kx; the actuator
     saturates it), ``mpc`` (the online QP), ``nearest`` (the law of the nearest region: the one
-    whose most violated facet is violated least, in the scaled box) or ``soft`` (the explicit law of the same problem with
-    the cart bound softened, ``soft_law``; where that is undefined too, LQR). Each such step is
+    whose most violated facet is violated least, in the scaled box) or ``soft`` (the explicit
+    law of the same problem with the cart bound softened, ``soft_law``; where that is undefined
+    too, LQR). Each such step is
     counted in ``outside_partition_steps``.
     """
 
