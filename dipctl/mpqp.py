@@ -411,8 +411,6 @@ class _Counter:
         self.qps = 0
 
 
-_EYE = {n: np.eye(n) for n in range(1, 64)}
-_ZEROS = {n: np.zeros(n) for n in range(1, 64)}
 
 
 def _chebyshev_highs(R, r, n):
