@@ -95,6 +95,17 @@ def _face_rows(p):
     return (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j])) | ((aj < 0) & (bt >= aj * lower[j])))
 
 
+def _u0_at(X, idx, F0, g0):
+    """u0 of each state by the law of its region ``idx`` (NaN where idx < 0): only the chosen
+    region's law, as (n, ntheta) gathered rows and one row-wise dot. Shapes: X (n, ntheta),
+    idx (n,), F0 (k, ntheta), g0 (k,); returns (n,)."""
+    jj = np.maximum(idx, 0)
+    with np.errstate(all="ignore"):
+        u = np.einsum("ij,ij->i", X, F0[jj]) + g0[jj]
+    u[idx < 0] = np.nan
+    return u
+
+
 class _Block:
     """The packed rows and u0 laws of a set of regions (ascending indices).
 
@@ -332,13 +343,7 @@ class _Block:
                 else:
                     j[redo] = _regions.locate_all(self.A_loc, self.b_loc, self.off_loc,
                                                   X[redo], self.tol)
-        inside = j >= 0
-        jj = np.maximum(j, 0)
-        # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
-        with np.errstate(all="ignore"):
-            u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g_arr[jj]
-        u[~inside] = np.nan
-        return j, u
+        return j, _u0_at(X, j, self.F0, self.g_arr)
 
 
 def partition_tree(partition, **options) -> _regions.HyperplaneTree:
@@ -607,13 +612,7 @@ class FastLaw:
             if not finite.all():
                 Xc = np.where(finite[:, None], Xc, 0.0)
             idx[s : s + len(Xc)] = np.where(finite, batch.locate(Xc), -1)
-        ok = idx >= 0
-        jj = np.maximum(idx, 0)
-        # The law of the chosen region only: (n, ntheta) gathered rows, one row-wise dot.
-        with np.errstate(all="ignore"):
-            u = np.einsum("ij,ij->i", X, self._law_F0[jj]) + self._law_g0[jj]
-        u[~ok] = np.nan
-        return idx, u
+        return idx, _u0_at(X, idx, self._law_F0, self._law_g0)
 
     def _batch_search(self):
         """The batched search (built on first use: it samples the partition and certifies
@@ -956,10 +955,7 @@ class _SmallBatch:
         with np.errstate(over="ignore"):  # (|x| > 3e38: inf, not inside the box)
             X32 = X.astype(np.float32)
         left, outside = self.ordered.settle(X32, np.arange(n), idx)
-        jj = np.maximum(idx, 0)
-        with np.errstate(all="ignore"):
-            u = np.einsum("ij,ij->i", X, self.F0[jj]) + self.g0[jj]
-        u[idx < 0] = np.nan
+        u = _u0_at(X, idx, self.F0, self.g0)
         rest = np.concatenate([left, outside])
         if len(rest):
             j, uu = self.block.first_batch(X[rest])
