@@ -473,21 +473,16 @@ def _max_last(Ar, br, counter):
 def _refine_radius(R, r, n, counter, x, rad):
     """Accurate Chebyshev radius near the threshold: daqp with a tight proximal stopping
     rule, else HiGHS with tight tolerances; the larger valid value counts."""
-    need = r - np.abs(R).sum(axis=1) < 0
-    eye = np.eye(n)
-    Rb = np.vstack([R[need], eye, -eye])
-    rb = np.concatenate([r[need], np.ones(2 * n)])
-    Ar = np.hstack([Rb, np.ones((len(rb), 1))])
-    f = np.zeros(n + 1)
-    f[-1] = -1.0
+    Ar, rb = _ball_lp(R, r, n)
+    low, sense = _lp_bounds(len(rb))
     counter.lps += 1
     y, _, flag, _ = daqp.solve(
         _ZEROS2[n + 1],
-        f,
+        _COST_LAST[n + 1],
         Ar,
         rb,
-        np.full(len(rb), -_INF),
-        np.zeros(len(rb), dtype=np.int32),
+        low,
+        sense,
         eps_prox=1e-2,
         eta_prox=1e-9,
         primal_tol=_DAQP_PRIMAL_TOL,
@@ -565,6 +560,14 @@ def _region_radius(R, r, n, counter):
     daqp's least-distance solves do that unreliably on the thin slabs of the study's problem.
     Rows that hold on the whole box cannot touch a ball inside it and are left out.
     """
+    y = _max_last(*_ball_lp(R, r, n), counter)
+    return y[:n], float(y[n])
+
+
+def _ball_lp(R, r, n):
+    """The Chebyshev-ball LP of {R θ̃ ≤ r} ∩ [-1, 1]ⁿ (unit rows) as ``Ar y ≤ br`` in
+    y = (θ̃, ρ): the rows that can bound a ball inside the box (the others hold on the whole
+    box), then the box's."""
     need = r < np.abs(R).sum(axis=1)
     k = int(need.sum())
     Ar = np.empty((k + 2 * n, n + 1))
@@ -573,8 +576,7 @@ def _region_radius(R, r, n, counter):
     Ar[k:] = _BOX_BALL[n]
     br = np.ones(k + 2 * n)
     br[:k] = r[need]
-    y = _max_last(Ar, br, counter)
-    return y[:n], float(y[n])
+    return Ar, br
 
 
 #: The box's rows in the Chebyshev LP, [I 1; -I 1], by dimension.
@@ -1234,6 +1236,7 @@ def _solve(
             act0, _ = _initial_active_set(nrm, counter)
             seeds = [] if act0 is None else [act0]
     t_explore = time.perf_counter()
+    workers_used = 1
     if seeds:
         _TASK.update(nrm=nrm, tol=tol, qp=(H, F, G, W, S, c),
                      rays=np.random.default_rng(12345).standard_normal((n, _RAYS_PER_DIM * n)))
@@ -1241,6 +1244,7 @@ def _solve(
             with _Pool(workers) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
                 _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
+                workers_used = pool.used
         finally:
             _TASK.clear()
     stats_extra["explore_seconds"] = time.perf_counter() - t_explore
@@ -1257,7 +1261,7 @@ def _solve(
         "lex_rejected": state["lex"],
         "repairs": state["repairs"],
         "unresolved": state["unresolved"],
-        "workers": _Pool.used,
+        "workers": workers_used,
         **stats_extra,
         "build_seconds": time.perf_counter() - t0,
     }
@@ -1295,16 +1299,19 @@ def _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, see
 class _Pool:
     """Worker processes for the walk, started on first use (small problems never pay for
     them) by fork, so that they inherit ``_TASK``; ``workers`` 1 runs everything in-process.
-    ``_Pool.used`` is the number of processes the last build used."""
+    """
 
     #: Rounds with fewer candidates than this run in-process.
     MIN_BATCH = 256
-    used = 1
 
     def __init__(self, workers):
         self.workers = max(1, int(workers))
         self.pool = None
-        _Pool.used = 1
+
+    @property
+    def used(self):
+        """Processes the walk ran in: 1 until the workers were started."""
+        return 1 if self.pool is None else self.workers
 
     def __enter__(self):
         return self
@@ -1322,7 +1329,6 @@ class _Pool:
             import multiprocessing
 
             self.pool = multiprocessing.get_context("fork").Pool(self.workers)
-            _Pool.used = self.workers
         chunk = max(1, min(32, len(items) // (4 * self.workers)))
         return self.pool.imap(fn, items, chunksize=chunk)
 
