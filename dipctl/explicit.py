@@ -215,6 +215,7 @@ def explicit_controller(scenario, cache_dir=None, **kwargs) -> ExplicitMPC:
             soft_law = explicit_law(soft, cache_dir, **kwargs)
     # Set up the point location now, not on the first control step: on a partition of
     # thousands of regions it takes seconds, which would otherwise count as controller time.
-    for each in {id(x): x for x in (law, soft_law) if x is not None}.values():
-        _ = each.fast
+    _ = law.fast
+    if soft_law is not None and soft_law is not law:
+        _ = soft_law.fast
     return ExplicitMPC(law=law, fallback=scenario.regions.outside, soft_law=soft_law)
