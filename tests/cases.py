@@ -1,8 +1,10 @@
 """Problems shared by several test files (imported from the tests' own folder)."""
 
 import numpy as np
+import yaml
 
 from dipctl import solve_mpqp
+from dipctl.scenario import packaged_scenario_dir, read_yaml
 
 
 def random_partition(seed, nz=4, ntheta=3, m=14):
@@ -15,3 +17,35 @@ def random_partition(seed, nz=4, ntheta=3, m=14):
     W = rng.uniform(0.2, 1.0, m)
     S = rng.standard_normal((m, ntheta))
     return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
+
+
+def facet_points(p, push=0.0):
+    """Each region's Chebyshev centre projected onto each of its facets (on a shared facet, or
+    in the tolerance band of a neighbour), moved outwards by ``push`` (scaled units)."""
+    pts = []
+    for i in range(p.n_regions):
+        c = p.chebyshev_centre[i]
+        for r in range(p.offsets[i], p.offsets[i + 1]):
+            a = p.A[r]
+            pts.append(c + (p.b[r] - a @ c + push) / (a @ a) * a)
+    return np.array(pts)
+
+
+def scenario_data(base="paper-case1"):
+    """A packaged scenario's YAML data, without its expectations (checks of the full-length
+    run, not of the variants the tests make)."""
+    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
+    data.pop("expectations", None)
+    return data
+
+
+def scenario_text(changes: dict, base="paper-case1") -> str:
+    """YAML text of a packaged scenario with some keys changed (dotted paths)."""
+    data = scenario_data(base)
+    for path, value in changes.items():
+        *parents, last = path.split(".")
+        node = data
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    return yaml.safe_dump(data, sort_keys=False)

@@ -6,13 +6,12 @@ import json
 import h5py
 import numpy as np
 import pytest
-import yaml
+from cases import scenario_text
 from typer.testing import CliRunner
 
 import dipctl
 from dipctl.cli import app
 from dipctl.metrics import METRIC_KEYS
-from dipctl.scenario import packaged_scenario_dir, read_yaml
 
 runner = CliRunner()
 
@@ -39,18 +38,6 @@ def strict_json(text):
         raise ValueError(f"non-JSON constant {name} in the output")
 
     return json.loads(text, parse_constant=no_constant)
-
-
-def scenario_text(changes: dict, base="paper-case1") -> str:
-    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
-    data.pop("expectations", None)  # checks of the full-length run, not of these variants
-    for path, value in changes.items():
-        *parents, last = path.split(".")
-        node = data
-        for key in parents:
-            node = node[key]
-        node[last] = value
-    return yaml.safe_dump(data, sort_keys=False)
 
 
 @pytest.fixture

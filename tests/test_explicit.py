@@ -4,28 +4,16 @@ location, the empc controller's fallback, reading the cache back, and the cache 
 import numpy as np
 import pytest
 import yaml
+from cases import scenario_data, scenario_text
 
 import dipctl
 from dipctl.explicit import ExplicitMPC, build_partition
 from dipctl.qp import QPSolver
-from dipctl.scenario import load_scenario, packaged_scenario_dir, parse_scenario, read_yaml
-
-
-def scenario_data(base="paper-case1"):
-    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
-    data.pop("expectations", None)  # checks of the full-length run, not of these variants
-    return data
+from dipctl.scenario import load_scenario, parse_scenario
 
 
 def variant(changes: dict, base="paper-case1"):
-    data = scenario_data(base)
-    for path, value in changes.items():
-        *parents, last = path.split(".")
-        node = data
-        for key in parents:
-            node = node[key]
-        node[last] = value
-    return parse_scenario(yaml.safe_dump(data, sort_keys=False), source="variant.yaml")
+    return parse_scenario(scenario_text(changes, base), source="variant.yaml")
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from cases import random_partition
+from cases import facet_points, random_partition
 
 from dipctl import __version__
 from dipctl.explicit import build_partition
@@ -25,18 +25,6 @@ def states(p, n, seed=1, widen=1.1):
     mid, hw = 0.5 * (p.upper + p.lower), 0.5 * (p.upper - p.lower)
     X = mid + hw * rng.uniform(-widen, widen, (n, p.ntheta))
     return np.vstack([X, p.chebyshev_centre])
-
-
-def facet_points(p):
-    """Each region's Chebyshev centre projected onto each of its facets: on shared facets, or
-    in the tolerance band of a neighbour (both rules of the location are exercised)."""
-    pts = []
-    for i in range(p.n_regions):
-        c = p.chebyshev_centre[i]
-        for r in range(p.offsets[i], p.offsets[i + 1]):
-            a = p.A[r]
-            pts.append(c + (p.b[r] - a @ c) / (a @ a) * a)
-    return np.array(pts)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from cases import random_partition
+from cases import facet_points, random_partition
 
 from dipctl import fastlaw
 from dipctl.explicit import build_partition
@@ -38,18 +38,6 @@ def states(p, n, seed=1, widen=1.1):
     mid, hw = 0.5 * (p.upper + p.lower), 0.5 * (p.upper - p.lower)
     X = mid + hw * rng.uniform(-widen, widen, (n, p.ntheta))
     return np.vstack([X, p.chebyshev_centre, p.lower, p.upper])
-
-
-def facet_points(p, push=0.0):
-    """Each region's Chebyshev centre projected on each of its facets, moved outwards by
-    ``push`` (scaled units: 0.5 tol lands where only the nearest-region rule holds it)."""
-    pts = []
-    for i in range(p.n_regions):
-        c = p.chebyshev_centre[i]
-        for r in range(p.offsets[i], p.offsets[i + 1]):
-            a = p.A[r]
-            pts.append(c + (p.b[r] - a @ c + push) / (a @ a) * a)
-    return np.array(pts)
 
 
 def split_points(law, p, n, seed=0):

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from cases import random_partition
+from cases import facet_points, random_partition
 from scipy.optimize import linprog
 
 from dipctl.regions import HyperplaneTree, certify_disjoint, locate_all
@@ -42,18 +42,6 @@ def missing(tree, p, X):
     survived = np.zeros((len(X), p.n_regions), dtype=bool)
     survived[point, region] = True
     return np.argwhere((worst_slack(p, X) >= -p.tol) & ~survived)
-
-
-def facet_points(p, push=0.0):
-    """Each region's Chebyshev centre projected on each of its facets (on a shared facet the
-    neighbour holds it too), moved outwards by ``push`` (scaled units)."""
-    pts = []
-    for i in range(p.n_regions):
-        c = p.chebyshev_centre[i]
-        for r in range(p.offsets[i], p.offsets[i + 1]):
-            a = p.A[r]
-            pts.append(c + (p.b[r] - a @ c + push) / (a @ a) * a)
-    return np.array(pts)
 
 
 def split_points(tree, p, n, seed):

@@ -2,24 +2,16 @@
 
 import numpy as np
 import pytest
-import yaml
+from cases import scenario_text
 
 import dipctl
 from dipctl.metrics import METRIC_KEYS
-from dipctl.scenario import packaged_scenario_dir, parse_scenario, read_yaml
+from dipctl.scenario import parse_scenario
 
 
 def variant(base: str, changes: dict):
     """A packaged scenario with some keys changed (dotted paths), read through parse_scenario."""
-    data = read_yaml((packaged_scenario_dir() / f"{base}.yaml").read_text()).data
-    data.pop("expectations", None)  # checks of the full-length run, not of these variants
-    for path, value in changes.items():
-        *parents, last = path.split(".")
-        node = data
-        for key in parents:
-            node = node[key]
-        node[last] = value
-    return parse_scenario(yaml.safe_dump(data, sort_keys=False), source=f"{base}-variant.yaml")
+    return parse_scenario(scenario_text(changes, base), source=f"{base}-variant.yaml")
 
 
 @pytest.fixture(scope="module")
