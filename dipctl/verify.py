@@ -95,11 +95,11 @@ def verify_law(partition, problem, samples: int = 2000, seed: int = 0,
             active_mismatch += 1
         if progress is not None and i % 200 == 0:
             progress(i, X.shape[0])
-    overlaps = int((_membership_counts(partition, X, partition.tol) > 1).sum())
+    deep = _membership_counts(partition, X, partition.tol)
+    overlaps = int((deep > 1).sum())
     # Within tol of a region counts as in it (the partition's rule), so only an infeasible
     # state deeper inside a region than that is an error.
-    infeasible_located = int((_membership_counts(partition, X[infeasible], partition.tol) > 0)
-                             .sum()) if infeasible else 0
+    infeasible_located = int((deep[infeasible] > 0).sum())
     ok = (max_du <= du_tol and gaps == 0 and overlaps == 0 and active_mismatch == 0
           and infeasible_located == 0 and unsolved == 0)
     return {
