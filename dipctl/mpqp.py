@@ -79,6 +79,7 @@ in θ̃ is at least ``tol``, and a point θ is inside region i when ``min(b_i - 
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -86,7 +87,7 @@ from dataclasses import dataclass, field, replace
 import daqp
 import numpy as np
 import scipy.linalg as sla
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from dipctl import regions as _regions
 
@@ -1117,7 +1118,7 @@ def solve_mpqp(
     ValueError
         On inconsistent shapes, a non-positive-definite H or an empty box.
     """
-    with threadpool_limits(limits=1):
+    with _blas_controller().limit(limits=1):
         return _solve(
             H,
             F,
@@ -1135,6 +1136,13 @@ def solve_mpqp(
             seed,
             _default_workers() if workers is None else workers,
         )
+
+
+@functools.cache
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS libraries, found once (finding them costs
+    ~2 ms, as much as building a small partition)."""
+    return ThreadpoolController()
 
 
 def _default_workers():
@@ -1277,8 +1285,7 @@ def _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, see
     rng = np.random.default_rng(seed)
     samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
     for _ in range(10 if repair_samples else 0):
-        Rs, rs, offs = fin.stacked()
-        miss = np.flatnonzero(_regions.locate_all(Rs, rs, offs, samples, tol) < 0)
+        miss = fin.uncovered(samples, tol)
         new_seeds = []
         for k in miss:
             if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
@@ -1344,6 +1351,7 @@ def _lp_min(R, r, f, n, counter):
 
 
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
+_EYE2 = {n: np.eye(n) for n in range(1, 64)}
 
 
 def _minimal_rows(R, r, n, counter, rays):
@@ -1354,10 +1362,14 @@ def _minimal_rows(R, r, n, counter, rays):
     2. One LP gives the Chebyshev ball (redundant rows do not change it).
     3. Rays from its centre in random directions certify the rows they hit first as facets
        (vectorised, no solve).
-    4. Each row still undecided is dropped iff max R_i θ̃ over the other remaining rows is
-       below r_i (minus _REDUNDANCY_SLOP): one small LP each; a dropped row leaves the later
+    4. The bounding box (2·nθ small LPs). A row that holds on the whole bounding box is
+       redundant (no LP), and the box's own rows are decided with no LP of their own: the face
+       θ̃_j ≤ 1 is redundant iff max θ̃_j over the polytope is below 1 (the polytope is
+       convex, so if leaving the face out let θ̃_j exceed 1, the polytope itself would reach
+       θ̃_j = 1); likewise for -1 and for several faces at once.
+    5. Each row of R still undecided is dropped iff max R_i θ̃ over the other remaining rows
+       is below r_i (minus _REDUNDANCY_SLOP): one small LP each; a dropped row leaves the later
        tests too (dropping a redundant row does not change the polytope).
-    5. The bounding box of the result (2·nθ small LPs).
 
     ``rays``: the directions, shape (n, k), the same for every region (so that the result does
     not depend on the order in which regions are processed).
@@ -1379,16 +1391,19 @@ def _minimal_rows(R, r, n, counter, rays):
     cc, rad = _chebyshev(Rn, rn, n, counter)
     slack = np.maximum(rn - Rn @ cc, 0.0)
     speed = Rn @ rays
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(speed > 1e-12, slack[:, None] / speed, np.inf)
-    part2 = np.argpartition(t, 1, axis=0)[:2]
-    t2 = np.take_along_axis(t, part2, axis=0)
-    first = np.where(t2[0] <= t2[1], part2[0], part2[1])
-    tmin, tnext = np.minimum(t2[0], t2[1]), np.maximum(t2[0], t2[1])
+    t = np.full(speed.shape, np.inf)
+    np.divide(slack[:, None], speed, out=t, where=speed > 1e-12)
+    # The first and second row each ray hits (argmin twice: cheaper than argpartition here).
+    ray_ids = np.arange(t.shape[1])
+    first = t.argmin(axis=0)
+    tmin = t[first, ray_ids]
+    t[first, ray_ids] = np.inf
+    tnext = t.min(axis=0)
     clear = (tnext - tmin > 1e-9 * (1.0 + tmin)) & np.isfinite(tmin)
     alive = np.ones(k, dtype=bool)
     facet = np.zeros(k, dtype=bool)
     facet[first[clear]] = True
+    facet[k - 2 * n :] = True  # the box's rows: decided by the bounding box (step 4)
     # Exits: by default the centre's projection on the row's plane, along the normal (used only
     # where no certificate below gives a better one).
     ex_pt = cc[None, :] + slack[:, None] * Rn
@@ -1400,7 +1415,13 @@ def _minimal_rows(R, r, n, counter, rays):
     ex_pt[rows_hit] = cc[None, :] + (tmin[cols] * rays[:, cols]).T
     ex_dir[rows_hit] = (rays[:, cols] / sp).T
     ex_reach[rows_hit] = (tnext[cols] - tmin[cols]) * sp
-    for i in np.flatnonzero(~facet):
+    # The bounding box first (it does not depend on which rows are redundant): a row that
+    # holds on the whole bounding box is redundant with no LP of its own.
+    bbox = _bbox(Rn, rn, n, counter)
+    bb_c, bb_h = 0.5 * (bbox[1] + bbox[0]), 0.5 * (bbox[1] - bbox[0])
+    loose = Rn @ bb_c + np.abs(Rn) @ bb_h <= rn - _REDUNDANCY_SLOP
+    alive &= facet | ~loose
+    for i in np.flatnonzero(~facet & ~loose):
         # Row i is redundant iff max R_i θ̃ over the other (alive) rows is ≤ r_i. The LP can
         # be off by a few 1e-7 on thin slabs, so a row is dropped only when the maximum is
         # below r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet
@@ -1414,6 +1435,8 @@ def _minimal_rows(R, r, n, counter, rays):
                 ex_dir[i] = (x - cc) / rise
                 ex_pt[i] = cc + slack[i] * ex_dir[i]
                 ex_reach[i] = rise - slack[i]
+    alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
+    alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
     exits = (ex_pt[alive], ex_dir[alive], ex_reach[alive])
     if rad < 1e-5:
@@ -1423,28 +1446,28 @@ def _minimal_rows(R, r, n, counter, rays):
         cc2, rad2 = _chebyshev_highs(Rm, rm, n)
         if cc2 is not None and rad2 > rad:
             cc, rad = cc2, rad2
-    return Rm, rm, src[alive], cc, rad, _bbox(Rm, rm, n, counter), exits
+    return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), exits
 
 
 def _bbox(R, r, n, counter):
     """Bounding box (2, n) of {R θ̃ ≤ r} (bounded), slightly padded outwards."""
     out = np.zeros((2, n))
+    eye = _EYE2[n]
     for j in range(n):
-        f = np.zeros(n)
-        f[j] = 1.0
-        x, ok = _lp_min(R, r, f, n, counter)
+        x, ok = _lp_min(R, r, eye[j], n, counter)
         out[0, j] = x[j] if ok else -1.0
-        x, ok = _lp_min(R, r, -f, n, counter)
+        x, ok = _lp_min(R, r, -eye[j], n, counter)
         out[1, j] = x[j] if ok else 1.0
-    # Pad against the LP's last digits (an outer box is all that is needed).
-    return np.clip(out + np.array([[-1e-7], [1e-7]]), -1.0, 1.0)
+    # Pad against the LP's last digits (an outer box is all that is needed); not clipped to
+    # the box, so that a maximum at the box's face shows (see _minimal_rows).
+    return out + np.array([[-1e-7], [1e-7]])
 
 
 def _affine_law(H, F, G, W, S, c, rows):
     """z*(θ) = Fz θ + gz for the active rows ``rows`` of G, by a null-space KKT solve.
 
-    With G_Aᵀ = Y R (QR) and N an orthonormal basis of the null space of G_A:
-    z = Y R⁻ᵀ (W_A + S_A θ) + N z_N,  z_N = -(NᵀHN)⁻¹ Nᵀ (H Y R⁻ᵀ (W_A + S_A θ) + Fθ + c).
+    With z_Y = G_A⁺ (W_A + S_A θ) (least-norm) and N an orthonormal basis of the null space
+    of G_A: z = z_Y + N z_N,  z_N = -(NᵀHN)⁻¹ Nᵀ (H z_Y + Fθ + c).
     H⁻¹ is never formed (the study's H has cond ≈ 5e9), a fully active set (|A| = nz) gives z
     from G_A alone, and two steps of iterative refinement with the KKT residual computed in
     extended precision (``np.longdouble``) make the law accurate to the data's last digits.
@@ -1457,30 +1480,37 @@ def _affine_law(H, F, G, W, S, c, rows):
     GA = G[rows]
     bA = np.hstack([S[rows], W[rows][:, None]])
     if k:
-        Q, R = np.linalg.qr(GA.T, mode="complete")
-        Y, N, Rk = Q[:, :k], Q[:, k:], R[:k, :k]
+        # G_Aᵀ = U_k Σ Vᵀ (an SVD, complete U: the same bases as a QR, and cheaper in numpy
+        # for these tiny matrices); the null space is N = U[:, k:] and the least-norm solution
+        # of G_A z = r_prim is U_k Σ⁻¹ Vᵀ r_prim. The systems have at most nz (a handful of)
+        # unknowns: explicit inverses and matmuls cost a few µs where scipy's solvers cost
+        # ~30 µs a call, and the refinement below removes their rounding (it contracts by
+        # cond·eps per step).
+        U, sv, Vt = np.linalg.svd(GA.T)
+        N = U[:, k:]
+        YR = (U[:, :k] / sv) @ Vt  # (nz, k)
     else:
-        Y, N, Rk = np.zeros((nz, 0)), np.eye(nz), None
-    NHN = sla.cho_factor(N.T @ H @ N, lower=True) if k < nz else None
+        N, YR = np.eye(nz), None
+    # z_N part: N (NᵀHN)⁻¹ Nᵀ, (nz, nz); none when the active set fixes z.
+    P = N @ np.linalg.inv(N.T @ H @ N) @ N.T if k < nz else None
 
     def kkt_solve(r_stat, r_prim):
         # Solve H z + G_Aᵀ λ = r_stat, G_A z = r_prim for z (λ not needed).
-        zY = Y @ sla.solve_triangular(Rk, r_prim, trans="T", lower=False) if k else 0.0 * r_stat
-        if NHN is None:
+        zY = YR @ r_prim if k else 0.0 * r_stat
+        if P is None:
             return zY
-        return zY + N @ sla.cho_solve(NHN, N.T @ (r_stat - H @ zY))
+        return zY + P @ (r_stat - H @ zY)
 
     z = kkt_solve(-Fc, bA)
-    if k < nz:
-        # Iterative refinement; residuals of the stationarity condition projected on the null
-        # space (the multipliers absorb the range part) and of the active constraints.
-        Hl, Fl = H.astype(np.longdouble), Fc.astype(np.longdouble)
-        Gl, bl = GA.astype(np.longdouble), bA.astype(np.longdouble)
-        for _ in range(2):
-            zl = z.astype(np.longdouble)
-            r_stat = (-Fl - Hl @ zl).astype(float)
-            r_prim = (bl - Gl @ zl).astype(float) if k else np.zeros((0, Fc.shape[1]))
-            z = z + kkt_solve(r_stat, r_prim)
+    # Iterative refinement; residuals of the stationarity condition projected on the null
+    # space (the multipliers absorb the range part) and of the active constraints.
+    Hl, Fl = H.astype(np.longdouble), Fc.astype(np.longdouble)
+    Gl, bl = GA.astype(np.longdouble), bA.astype(np.longdouble)
+    for _ in range(2):
+        zl = z.astype(np.longdouble)
+        r_stat = (-Fl - Hl @ zl).astype(float)
+        r_prim = (bl - Gl @ zl).astype(float) if k else np.zeros((0, Fc.shape[1]))
+        z = z + kkt_solve(r_stat, r_prim)
     return z[:, :-1], z[:, -1]
 
 
@@ -1499,6 +1529,18 @@ class _Finalised:
         self.bbox.append(bbox)
         self.cheb.append((centre, radius))
         self.laws.append(law)
+
+    def uncovered(self, samples, tol):
+        """Indices of the samples (m, n) outside every region by more than tol (the rule of
+        :func:`dipctl.regions.locate_all`), region by region: the samples left shrink as
+        regions cover them, so this costs less than checking every region at every sample."""
+        left = np.arange(len(samples))
+        for R, r in zip(self.R, self.r, strict=True):
+            if not len(left):
+                break
+            inside = (samples[left] @ R.T <= r + tol).all(axis=1)
+            left = left[~inside]
+        return left
 
     def stacked(self):
         offs = np.zeros(len(self.r) + 1, dtype=np.int64)
