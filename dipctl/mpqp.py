@@ -117,8 +117,9 @@ _LP_FUZZ = 3e-6
 _REDUNDANCY_SLOP = 1e-6
 #: Rows in the small LP that decides most thin candidates (see _candidate).
 _SUBSET_ROWS = 24
-#: Rays per parameter dimension shot from each kept region's Chebyshev centre (facet certificates).
-_RAYS_PER_DIM = 64
+#: Rays per parameter dimension shot from each kept region's Chebyshev centre (facet certificates;
+#: 64 per dimension certified almost no more facets than 16 on the shipped problems).
+_RAYS_PER_DIM = 16
 #: daqp primal feasibility tolerance (rows have unit norm).
 _DAQP_PRIMAL_TOL = 1e-12
 _INF = 1e30
@@ -414,15 +415,6 @@ class _Counter:
 
 
 
-def _chebyshev_highs(R, r, n):
-    """Chebyshev ball of {R θ̃ ≤ r} (bounded) by HiGHS: (centre, radius). Second opinions only."""
-    nr = np.linalg.norm(R, axis=1)
-    y = _highs_max_last(np.hstack([R, nr[:, None]]), r)
-    if y is None:
-        return None, -np.inf
-    return y[:n], float(y[n])
-
-
 _BUF = {"low": np.full(0, -_INF), "sense": np.zeros(0, dtype=np.int32)}
 
 
@@ -438,15 +430,6 @@ def _lp_bounds(k):
 
 
 _COST_LAST = {nv: np.concatenate([np.zeros(nv - 1), [-1.0]]) for nv in range(1, 64)}
-
-
-def _chebyshev(R, r, n, counter):
-    """Chebyshev ball of {θ̃ : R θ̃ ≤ r} (unit rows; the box must be among the rows).
-
-    Returns (centre (n,), radius). An LP in (θ̃, ρ): max ρ s.t. R θ̃ + ρ ≤ r.
-    """
-    y = _max_last(np.hstack([R, np.ones((R.shape[0], 1))]), r, counter)
-    return y[:n], float(y[n])
 
 
 def _max_last(Ar, br, counter):
@@ -864,7 +847,8 @@ def _candidate(nrm, mask, tol, counter, point=None):
     _LICQ: more rows than variables, or LICQ fails; _EMPTY: no parameter satisfies its region's
     inequalities, even relaxed by _TOUCH; _LEX: rejected by the lexicographic rule (another
     active set describes the same region); _THIN: non-empty but thinner than tol (dropped);
-    _KEPT: data = (act, K⁻¹, R, r, ids) from :func:`_region_rows`. ``point`` (θ̃, optional):
+    _KEPT: data = (act, K⁻¹, R, r, ids) from :func:`_region_rows` and the Chebyshev ball
+    (centre, radius) of the region. ``point`` (θ̃, optional):
     a point where the candidate is expected, or on its boundary (see below).
     """
     act = _bits(mask)
@@ -893,7 +877,7 @@ def _candidate(nrm, mask, tol, counter, point=None):
     if tol - _LP_FUZZ <= rad < tol:
         x, rad = _refine_radius(R, r, n, counter, x, rad)
     if rad >= tol:
-        return _KEPT, (act, Kinv, R, r, ids)
+        return _KEPT, (act, Kinv, R, r, ids, (x, rad))
     return (_THIN if rad >= -_TOUCH else _EMPTY), None
 
 
@@ -950,9 +934,9 @@ def _task(item):
     status, data = _candidate(nrm, mask, tol, counter, point)
     region = None
     if status == _KEPT:
-        act, Kinv, R, r, ids = data
+        act, Kinv, R, r, ids, ball = data
         n = nrm.E.shape[1]
-        Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays)
+        Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
         H, F, G, W, S, c = _TASK["qp"]
         law = _affine_law(H, F, G, W, S, c, nrm.rows[act])
         facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q])
@@ -1247,7 +1231,7 @@ def _solve(
     workers_used = 1
     if seeds:
         _TASK.update(nrm=nrm, tol=tol, qp=(H, F, G, W, S, c),
-                     rays=np.random.default_rng(12345).standard_normal((n, _RAYS_PER_DIM * n)))
+                     rays=np.random.default_rng(12345).standard_normal((_RAYS_PER_DIM * n, n)))
         try:
             with _Pool(workers) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
@@ -1352,14 +1336,19 @@ def _lp_min(R, r, f, n, counter):
 
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
 _EYE2 = {n: np.eye(n) for n in range(1, 64)}
+#: The box's rows [I; -I], and constant vectors, by dimension (no per-region allocation).
+_BOX_ROWS = {n: np.vstack([np.eye(n), -np.eye(n)]) for n in range(1, 64)}
+_ONES = {m: np.ones(m) for m in range(2, 128, 2)}
+_MINUS_ONES = {m: np.full(m, -1, dtype=np.int64) for m in range(2, 128, 2)}
 
 
-def _minimal_rows(R, r, n, counter, rays):
+def _minimal_rows(R, r, n, counter, rays, ball):
     """Rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows) without the redundant ones, Chebyshev
     ball and bounding box.
 
     1. Rows that hold on the whole box (r - ‖R‖₁ ≥ 0) are dropped (vectorised).
-    2. One LP gives the Chebyshev ball (redundant rows do not change it).
+    2. The Chebyshev ball ``ball`` = (centre, radius) of the region, from :func:`_candidate`
+       (redundant rows do not change it).
     3. Rays from its centre in random directions certify the rows they hit first as facets
        (vectorised, no solve).
     4. The bounding box (2·nθ small LPs). A row that holds on the whole bounding box is
@@ -1371,7 +1360,7 @@ def _minimal_rows(R, r, n, counter, rays):
        is below r_i (minus _REDUNDANCY_SLOP): one small LP each; a dropped row leaves the later
        tests too (dropping a redundant row does not change the polytope).
 
-    ``rays``: the directions, shape (n, k), the same for every region (so that the result does
+    ``rays``: the directions, shape (k, n), the same for every region (so that the result does
     not depend on the order in which regions are processed).
 
     Returns (R_min, r_min, src, centre (n,), radius, bbox (2, n), exits), all in scaled units;
@@ -1383,41 +1372,45 @@ def _minimal_rows(R, r, n, counter, rays):
     segment from the centre to the redundancy LP's maximiser (which satisfies every other row).
     """
     need = r - np.abs(R).sum(axis=1) < 0
-    eye = np.eye(n)
-    Rn = np.vstack([R[need], eye, -eye])
-    rn = np.concatenate([r[need], np.ones(2 * n)])
-    src = np.concatenate([np.flatnonzero(need), np.full(2 * n, -1, dtype=np.int64)])
+    Rn = np.concatenate([R[need], _BOX_ROWS[n]])
+    rn = np.concatenate([r[need], _ONES[2 * n]])
+    src = np.concatenate([np.flatnonzero(need), _MINUS_ONES[2 * n]])
     k = len(rn)
-    cc, rad = _chebyshev(Rn, rn, n, counter)
+    cc, rad = ball
     slack = np.maximum(rn - Rn @ cc, 0.0)
-    speed = Rn @ rays
-    t = np.full(speed.shape, np.inf)
-    np.divide(slack[:, None], speed, out=t, where=speed > 1e-12)
+    # Distance along each ray (rows of ``rays``) to each row's plane: (rays, rows).
+    speed = rays @ Rn.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = slack / speed
+    t[speed <= 1e-12] = np.inf
     # The first and second row each ray hits (argmin twice: cheaper than argpartition here).
-    ray_ids = np.arange(t.shape[1])
-    first = t.argmin(axis=0)
-    tmin = t[first, ray_ids]
-    t[first, ray_ids] = np.inf
-    tnext = t.min(axis=0)
+    ray_ids = np.arange(len(t))
+    first = t.argmin(axis=1)
+    tmin = t[ray_ids, first]
+    t[ray_ids, first] = np.inf
+    tnext = t.min(axis=1)
     clear = (tnext - tmin > 1e-9 * (1.0 + tmin)) & np.isfinite(tmin)
     alive = np.ones(k, dtype=bool)
     facet = np.zeros(k, dtype=bool)
     facet[first[clear]] = True
-    facet[k - 2 * n :] = True  # the box's rows: decided by the bounding box (step 4)
+    # The box's rows are decided by the bounding box (step 4); a box face a ray hit first is
+    # a facet, so the bounding box reaches it with no LP.
+    face_hit = facet[k - 2 * n :].copy()
+    facet[k - 2 * n :] = True
     # Exits: by default the centre's projection on the row's plane, along the normal (used only
-    # where no certificate below gives a better one).
-    ex_pt = cc[None, :] + slack[:, None] * Rn
+    # where no certificate below gives a better one); for the rows a ray hit first, that ray.
+    ex_pt = cc + slack[:, None] * Rn
     ex_dir = Rn.copy()
     ex_reach = np.zeros(k)
-    cols = np.flatnonzero(clear)
-    rows_hit = first[cols]
-    sp = speed[rows_hit, cols]
-    ex_pt[rows_hit] = cc[None, :] + (tmin[cols] * rays[:, cols]).T
-    ex_dir[rows_hit] = (rays[:, cols] / sp).T
-    ex_reach[rows_hit] = (tnext[cols] - tmin[cols]) * sp
+    hit_rays = np.flatnonzero(clear)
+    rows_hit = first[hit_rays]
+    sp = speed[hit_rays, rows_hit][:, None]
+    ex_pt[rows_hit] = cc + tmin[hit_rays][:, None] * rays[hit_rays]
+    ex_dir[rows_hit] = rays[hit_rays] / sp
+    ex_reach[rows_hit] = (tnext[hit_rays] - tmin[hit_rays]) * sp[:, 0]
     # The bounding box first (it does not depend on which rows are redundant): a row that
     # holds on the whole bounding box is redundant with no LP of its own.
-    bbox = _bbox(Rn, rn, n, counter)
+    bbox = _bbox(Rn, rn, n, counter, face_hit)
     bb_c, bb_h = 0.5 * (bbox[1] + bbox[0]), 0.5 * (bbox[1] - bbox[0])
     loose = Rn @ bb_c + np.abs(Rn) @ bb_h <= rn - _REDUNDANCY_SLOP
     alive &= facet | ~loose
@@ -1440,24 +1433,32 @@ def _minimal_rows(R, r, n, counter, rays):
     Rm, rm = Rn[alive], rn[alive]
     exits = (ex_pt[alive], ex_dir[alive], ex_reach[alive])
     if rad < 1e-5:
-        # daqp's LP can be off by a few 1e-7 on thin slabs: ask HiGHS as well, keep the larger
-        # (both are lower bounds up to their feasibility tolerances).
-        counter.lps += 1
-        cc2, rad2 = _chebyshev_highs(Rm, rm, n)
-        if cc2 is not None and rad2 > rad:
-            cc, rad = cc2, rad2
+        # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
+        # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
+        # up to their feasibility tolerances).
+        cc, rad = _refine_radius(Rm, rm, n, counter, cc, rad)
     return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), exits
 
 
-def _bbox(R, r, n, counter):
-    """Bounding box (2, n) of {R θ̃ ≤ r} (bounded), slightly padded outwards."""
+def _bbox(R, r, n, counter, face_hit=None):
+    """Bounding box (2, n) of {R θ̃ ≤ r} ∩ [-1, 1]ⁿ (bounded), slightly padded outwards.
+
+    ``face_hit`` (2n,) bool, optional: box faces known to be facets (θ̃_j ≤ 1 for the first
+    n, -θ̃_j ≤ 1 for the last n); the box reaches those with no LP."""
     out = np.zeros((2, n))
-    eye = _EYE2[n]
-    for j in range(n):
-        x, ok = _lp_min(R, r, eye[j], n, counter)
-        out[0, j] = x[j] if ok else -1.0
-        x, ok = _lp_min(R, r, -eye[j], n, counter)
-        out[1, j] = x[j] if ok else 1.0
+    out[0], out[1] = -1.0, 1.0
+    eye, zeros = _EYE2[n], _ZEROS2[n]
+    low, sense = _lp_bounds(R.shape[0])
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        for j in range(n):
+            if face_hit is not None and face_hit[(1 - side) * n + j]:
+                continue
+            # min ±θ̃_j by daqp's proximal LP mode (as _lp_min, inlined: 2n calls a region).
+            counter.lps += 1
+            x, _, flag, _ = daqp.solve(zeros, sign * eye[j], R, r, low, sense, eps_prox=1e-2,
+                                       primal_tol=_DAQP_PRIMAL_TOL)
+            if flag == 1:
+                out[side, j] = x[j]
     # Pad against the LP's last digits (an outer box is all that is needed); not clipped to
     # the box, so that a maximum at the box's face shows (see _minimal_rows).
     return out + np.array([[-1e-7], [1e-7]])
@@ -1510,7 +1511,10 @@ def _affine_law(H, F, G, W, S, c, rows):
         zl = z.astype(np.longdouble)
         r_stat = (-Fl - Hl @ zl).astype(float)
         r_prim = (bl - Gl @ zl).astype(float) if k else np.zeros((0, Fc.shape[1]))
-        z = z + kkt_solve(r_stat, r_prim)
+        dz = kkt_solve(r_stat, r_prim)
+        z = z + dz
+        if np.abs(dz).max() <= 1e-16 * np.abs(z).max():
+            break  # converged to the last digit: a second step changes nothing
     return z[:, :-1], z[:, -1]
 
 
@@ -1535,12 +1539,13 @@ class _Finalised:
         :func:`dipctl.regions.locate_all`), region by region: the samples left shrink as
         regions cover them, so this costs less than checking every region at every sample."""
         left = np.arange(len(samples))
-        for R, r in zip(self.R, self.r, strict=True):
+        # The widest regions first: they cover the most samples, the later ones see fewer.
+        for i in sorted(range(len(self.r)), key=lambda i: -self.cheb[i][1]):
             if not len(left):
                 break
-            inside = (samples[left] @ R.T <= r + tol).all(axis=1)
+            inside = (samples[left] @ self.R[i].T <= self.r[i] + tol).all(axis=1)
             left = left[~inside]
-        return left
+        return np.sort(left)
 
     def stacked(self):
         offs = np.zeros(len(self.r) + 1, dtype=np.int64)
