@@ -31,11 +31,14 @@ Every path below gives that answer exactly, up to floating-point rounding of the
 splits along facet normals, then per-leaf interval filters that leave ~2 candidate regions of
 hundreds):
 
-4. *One state*: ``y = D x`` (one matvec), a plain-Python walk (list look-ups), the leaf's
-   filters by ``bisect`` on plain lists with the masks as Python ints, then the surviving
-   regions in ascending order, each checked with one matvec of its own rows (and its u0 row),
-   the first that really contains x wins; if none, the second rule over the survivors (which
-   include every region within tol).
+4. *One state*: first the previous state's region (the closed loop's common case): if x is
+   deep inside it (every slack above ``_DEEP``), that region is the answer, with one matvec.
+   This is exact because a region is used so only once no lower region is certified to reach
+   into it that deep (:meth:`FastLaw._warm_safe`, on the region's first use). Otherwise ``y = D x`` (one matvec), a plain-Python walk (list
+   look-ups), the leaf's filters by ``bisect`` on plain lists with the masks as Python ints,
+   then the surviving regions in ascending order, each checked with one matvec of its own
+   rows (and its u0 row), the first that really contains x wins; if none, the second rule over
+   the survivors (which include every region within tol).
 5. *Batches* (:class:`_TreeBatch`): first the ordered pass of 3. over the most likely
    regions, then for the other states the same as 4., vectorised: the walk level by level,
    the filters by grid look-up, the surviving (state, region) pairs checked region by region
@@ -460,7 +463,9 @@ class FastLaw:
             buf = np.empty(e - a + 1)
             self._reg.append((M, p.b[a:e] + _TIE, buf, buf[: e - a],
                               np.empty(e - a, dtype=bool), float(self._law_g0[r]),
-                              bytes(e - a)))
+                              bytes(e - a), p.b[a:e] - _DEEP))
+        self._last = -1  # the region of the previous state, if safe (see _u0_tree)
+        self._safe = {}  # region -> may a state deep inside it be settled there (_warm_safe)
 
     @classmethod
     def from_partition(cls, partition, **kwargs) -> FastLaw:
@@ -501,17 +506,33 @@ class FastLaw:
                                               np.array(worst), 1, self.tol)[0])
 
     def _u0_tree(self, x):
+        reg = self._reg
+        if self._last >= 0:
+            # Closed loop: the state is usually still in the previous state's region. Deep
+            # inside it (every slack above _DEEP) no other region can contain the state (they
+            # overlap by rounding only, ~1e-6 at most; `dipctl verify` checks overlaps), so that
+            # region is the answer by both rules, with one matvec.
+            M, _, buf, rows, viol, g, clear, bdeep = reg[self._last]
+            _dot(M, x, buf)
+            _greater(rows, bdeep, viol)
+            if viol.tobytes() == clear:
+                u = float(buf[-1]) + g
+                if u - u == 0:
+                    return u
         y = _dot(self._D, x).tolist()
         lst, m = self._survivors(y)
-        reg = self._reg
         while m:
             low = m & -m
-            M, bt, buf, rows, viol, g, clear = reg[lst[low.bit_length() - 1]]
+            r = lst[low.bit_length() - 1]
+            M, bt, buf, rows, viol, g, clear, _ = reg[r]
             _dot(M, x, buf)
             _greater(rows, bt, viol)
             if viol.tobytes() == clear:  # no row violated (faster than viol.any())
                 u = float(buf[-1]) + g
-                return u if u - u == 0 else self._nan  # (inf or NaN in x)
+                if u - u == 0:
+                    self._last = r if self._warm_safe(r) else -1
+                    return u
+                return self._nan  # (inf or NaN in x)
             m ^= low
         if not math.isfinite(sum(y)):
             return self._nan
@@ -519,6 +540,23 @@ class FastLaw:
         if r < 0:
             return self._nan
         return float(self._law_F0[r] @ x) + self._reg[r][5]
+
+    def _warm_safe(self, r):
+        """Whether no lower region reaches into region r deeper than _DEEP (so a state
+        deep inside r belongs to r by the lowest-index rule): the tree's certified intervals
+        separate most lower regions from r, an LP certifies the rest
+        (:func:`dipctl.regions.certify_disjoint`). Computed once per region, on first use."""
+        ok = self._safe.get(r)
+        if ok is None:
+            lo, hi = self._tree.lo, self._tree.hi
+            lower = np.arange(r)
+            near = lower[~((lo[:r] > hi[r]) | (hi[:r] < lo[r])).any(axis=1)]
+            p = self._partition
+            pairs = np.column_stack([near, np.full(len(near), r)])
+            ok = bool(_regions.certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper, pairs,
+                                                _DEEP).all())
+            self._safe[r] = ok
+        return ok
 
     def u0(self, x) -> float:
         """First move u0 at one state; NaN outside every region.
@@ -568,7 +606,7 @@ class FastLaw:
         while m:
             low = m & -m
             r = lst[low.bit_length() - 1]
-            M, bt, buf, rows, viol, _, clear = self._reg[r]
+            M, bt, buf, rows, viol, _, clear, _ = self._reg[r]
             _dot(M, x, buf)
             _greater(rows, bt, viol)
             if viol.tobytes() == clear:

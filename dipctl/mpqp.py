@@ -579,7 +579,7 @@ def _licq_factor(nrm, act):
     Active sets have at most nz (a handful of) rows, so the Cholesky factor and its inverse
     are computed with plain floats: numpy's per-call overhead would cost ~100 µs here.
     """
-    K = nrm.MM[np.ix_(act, act)].tolist()
+    K = nrm.MM[act][:, act].tolist()
     k = len(act)
     L = [[0.0] * k for _ in range(k)]
     for i in range(k):
@@ -937,8 +937,7 @@ def _task(item):
         act, Kinv, R, r, ids, ball = data
         n = nrm.E.shape[1]
         Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
-        H, F, G, W, S, c = _TASK["qp"]
-        law = _affine_law(H, F, G, W, S, c, nrm.rows[act])
+        law = _affine_law(*_TASK["qp"], nrm.rows[act])
         facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q])
                   for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
         region = (act, Rm, rm, cc, rad, bbox, law, facets)
@@ -1230,7 +1229,9 @@ def _solve(
     t_explore = time.perf_counter()
     workers_used = 1
     if seeds:
-        _TASK.update(nrm=nrm, tol=tol, qp=(H, F, G, W, S, c),
+        # The problem's affine data as [linear | constant] blocks, for _affine_law.
+        _TASK.update(nrm=nrm, tol=tol, qp=(H, np.hstack([F, c[:, None]]), G,
+                                           np.hstack([S, W[:, None]])),
                      rays=np.random.default_rng(12345).standard_normal((_RAYS_PER_DIM * n, n)))
         try:
             with _Pool(workers) as pool:
@@ -1464,7 +1465,7 @@ def _bbox(R, r, n, counter, face_hit=None):
     return out + np.array([[-1e-7], [1e-7]])
 
 
-def _affine_law(H, F, G, W, S, c, rows):
+def _affine_law(H, Fc, G, SW, rows):
     """z*(θ) = Fz θ + gz for the active rows ``rows`` of G, by a null-space KKT solve.
 
     With z_Y = G_A⁺ (W_A + S_A θ) (least-norm) and N an orthonormal basis of the null space
@@ -1473,13 +1474,15 @@ def _affine_law(H, F, G, W, S, c, rows):
     from G_A alone, and two steps of iterative refinement with the KKT residual computed in
     extended precision (``np.longdouble``) make the law accurate to the data's last digits.
 
+    ``Fc`` = [F | c], shape (nz, nθ + 1), and ``SW`` = [S | W], shape (m, nθ + 1): the
+    problem's affine data as [linear | constant].
+
     Returns (Fz (nz, nθ), gz (nz,)).
     """
     nz = H.shape[0]
-    Fc = np.hstack([F, c[:, None]])  # affine data as [linear | constant]
     k = len(rows)
     GA = G[rows]
-    bA = np.hstack([S[rows], W[rows][:, None]])
+    bA = SW[rows]
     if k:
         # G_Aᵀ = U_k Σ Vᵀ (an SVD, complete U: the same bases as a QR, and cheaper in numpy
         # for these tiny matrices); the null space is N = U[:, k:] and the least-norm solution
