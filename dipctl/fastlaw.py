@@ -34,11 +34,13 @@ hundreds):
 4. *One state*: first the previous state's region (the closed loop's common case): if x is
    deep inside it (every slack above ``_DEEP``), that region is the answer, with one matvec.
    This is exact because a region is used so only once no lower region is certified to reach
-   into it that deep (:meth:`FastLaw._warm_safe`, on the region's first use). Otherwise ``y = D x`` (one matvec), a plain-Python walk (list
-   look-ups), the leaf's filters by ``bisect`` on plain lists with the masks as Python ints,
-   then the surviving regions in ascending order, each checked with one matvec of its own
-   rows (and its u0 row), the first that really contains x wins; if none, the second rule over
-   the survivors (which include every region within tol).
+   into it that deep (:meth:`FastLaw._warm_safe`, on the region's first use). Otherwise
+   ``y = D x`` (one matvec), a plain-Python walk (list look-ups), the leaf's filters by
+   ``bisect`` on plain lists with the masks as Python ints, then the surviving regions in
+   ascending order, each checked with one matvec of its own rows (and its u0 row), the first
+   that really contains x wins; if none, the second rule over the survivors (which include
+   every region within tol). On the sliver-bounded constrained partitions ~24 regions survive
+   the filters (of ~270 per leaf), so a state far from the previous one costs ~50 µs.
 5. *Batches* (:class:`_TreeBatch`): first the ordered pass of 3. over the most likely
    regions, then for the other states the same as 4., vectorised: the walk level by level,
    the filters by grid look-up, the surviving (state, region) pairs checked region by region
