@@ -34,7 +34,7 @@ hundreds):
 4. *One state*: first the previous state's region (the closed loop's common case): if x is
    deep inside it (every slack above ``_DEEP``), that region is the answer, with one matvec.
    This is exact because a region is used so only once no lower region is certified to reach
-   into it that deep (:meth:`FastLaw._warm_safe`, on the region's first use). Otherwise
+   into it that deep (:meth:`FastLaw._warm_safe`, on the first such hit). Otherwise
    ``y = D x`` (one matvec), a plain-Python walk (list look-ups), the leaf's filters by
    ``bisect`` on plain lists with the masks as Python ints, then the surviving regions in
    ascending order, each checked with one matvec of its own rows (and its u0 row), the first
@@ -517,7 +517,7 @@ class FastLaw:
             M, _, buf, rows, viol, g, clear, bdeep = reg[self._last]
             _dot(M, x, buf)
             _greater(rows, bdeep, viol)
-            if viol.tobytes() == clear:
+            if viol.tobytes() == clear and self._warm_safe(self._last):
                 u = float(buf[-1]) + g
                 if u - u == 0:
                     return u
@@ -532,7 +532,7 @@ class FastLaw:
             if viol.tobytes() == clear:  # no row violated (faster than viol.any())
                 u = float(buf[-1]) + g
                 if u - u == 0:
-                    self._last = r if self._warm_safe(r) else -1
+                    self._last = r
                     return u
                 return self._nan  # (inf or NaN in x)
             m ^= low
@@ -547,7 +547,9 @@ class FastLaw:
         """Whether no lower region reaches into region r deeper than _DEEP (so a state
         deep inside r belongs to r by the lowest-index rule): the tree's certified intervals
         separate most lower regions from r, an LP certifies the rest
-        (:func:`dipctl.regions.certify_disjoint`). Computed once per region, on first use."""
+        (:func:`dipctl.regions.certify_disjoint`). Computed once per region, the first time a
+        state is deep inside the previous state's region r (random states rarely are, but in
+        the largest regions; a closed loop is, in the few regions it stays in)."""
         ok = self._safe.get(r)
         if ok is None:
             lo, hi = self._tree.lo, self._tree.hi

@@ -126,7 +126,7 @@ _INF = 1e30
 #: Candidate status in the visited map (see _evaluate).
 _EMPTY, _THIN, _KEPT, _LICQ, _LEX = 0, 1, 2, 3, 4
 #: Version of the engine (part of the cache key the lead computes).
-ENGINE_VERSION = "2"
+ENGINE_VERSION = "3"
 
 
 class BuildLimitError(RuntimeError):
