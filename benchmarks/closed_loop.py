@@ -23,33 +23,10 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 
-class FastEMPC:
-    """``empc`` with FastLaw for one state (what ExplicitMPC does once it is wired to it)."""
-
-    name = "empc (FastLaw)"
-
-    def __init__(self, ctrl):
-        from dipctl.fastlaw import FastLaw
-
-        self.ctrl = ctrl
-        self.fast = FastLaw.from_partition(ctrl.law.partition)
-        self.outside_partition_steps = 0
-
-    def reset(self):
-        self.outside_partition_steps = 0
-
-    def evaluate(self, x):
-        u = self.fast.u0(x)
-        if u == u:
-            return np.array((u,))
-        self.outside_partition_steps += 1
-        return self.ctrl._fallback(np.asarray(x, float))
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="paper-case1")
-    ap.add_argument("--trajectories", type=int, default=10000)
+    ap.add_argument("--trajectories", type=int, default=10000, help="0: no sweep")
     ap.add_argument("--no-mpc", action="store_true", help="skip the online MPC closed loop")
     ap.add_argument("--cache-dir", default=None)
     args = ap.parse_args(argv)
@@ -66,23 +43,26 @@ def main(argv=None):
           f"{int(round(sc.simulation.duration / sc.sample_time))} steps")
     print(f"# machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
           f"numpy {np.__version__}, BLAS threads 1")
-    print(f"| {'controller':14s} | {'wall s':>8s} | {'mean call µs':>12s} | "
-          f"{'max call µs':>11s} | stabilised")
-    print(f"|{'-' * 16}|{'-' * 10}|{'-' * 14}|{'-' * 13}|-----------")
+    print(f"| {'controller':14s} | {'wall s':>8s} | {'median call µs':>14s} | "
+          f"{'mean call µs':>12s} | {'max call µs':>11s} | stabilised")
+    print(f"|{'-' * 16}|{'-' * 10}|{'-' * 16}|{'-' * 14}|{'-' * 13}|-----------")
     from dipctl.explicit import explicit_controller
 
-    names = ["lqr", "empc", "empc (FastLaw)"] + ([] if args.no_mpc else ["mpc"])
+    names = ["lqr", "empc"] + ([] if args.no_mpc else ["mpc"])
     for name in names:
-        kwargs = {"cache_dir": args.cache_dir} if name == "empc" else {}
-        ctrl = FastEMPC(explicit_controller(sc, args.cache_dir)) if "FastLaw" in name else name
+        # (the explicit law's point location is set up before the clock starts)
+        ctrl = explicit_controller(sc, args.cache_dir) if name == "empc" else name
         t0 = time.perf_counter()
-        res = simulate(sc, ctrl, **kwargs)
+        res = simulate(sc, ctrl)
         wall = time.perf_counter() - t0
         m = res.metrics
-        print(f"| {name:14s} | {wall:8.3f} | {m['step_time_mean_us']:12.2f} | "
+        med = float(np.median(res.step_times)) * 1e6
+        print(f"| {name:14s} | {wall:8.3f} | {med:14.2f} | {m['step_time_mean_us']:12.2f} | "
               f"{m['step_time_max_us']:11.1f} | {m['stabilized']}")
 
     n = args.trajectories
+    if n <= 0:
+        return
     print(f"\n# Batched sweep: {n} random initial states in the partition's box scaled by 0.2 "
           f"(cart, angles, rates), {sc.simulation.duration:g} s each")
     lower, upper = sc.box_bounds()

@@ -194,6 +194,10 @@ def main(argv=None):
                     help="cart-bounded partitions to time (K, comma separated; 0: none)")
     ap.add_argument("--batch-states", type=int, default=200_000)
     ap.add_argument("--markdown", action="store_true", help="markdown tables (for docs)")
+    ap.add_argument("--no-c", action="store_true",
+                    help="skip the exported C law (its search is slow on sliver partitions)")
+    ap.add_argument("--no-ppopt", action="store_true",
+                    help="skip PPOPT (it cannot build the cart-bounded scenarios' partitions)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     threadpool_limits(1)
@@ -217,21 +221,22 @@ def main(argv=None):
                                                    "one state")
     b = batched(fast.u0_batch, X)
     rows["dipctl FastLaw.u0_batch"] = (b, b, f"{1 / b:.2f} M states/s")
-    c_us, c_err, c_note = c_law(part, X, ctrl.law.build.key if ctrl.law.build else "",
-                                sc.name)
-    rows["dipctl exported C"] = (c_us, c_us, f"{c_note}; max |du| {c_err:.1e}"
-                                 if c_err is not None else c_note)
-    cn, en, nn = c_law(part, X, "", sc.name, flags=("-O2", "-march=native"))
-    rows["dipctl exported C (-march=native)"] = (cn, cn, f"{nn}; max |du| {en:.1e}"
-                                                 if en is not None else nn)
-    c32, e32, n32 = c_law(part, X, "", sc.name, precision="float")
-    rows["dipctl exported C (float)"] = (c32, c32, f"{n32}; max |du| {e32:.1e}"
-                                         if e32 is not None else n32)
-    pp = ppopt_online(problem, X)
-    if pp is None:
-        print("PPOPT: not installed (pip install -e '.[bench]'); skipped", file=sys.stderr)
-    else:
+    if not args.no_c:
+        c_us, c_err, c_note = c_law(part, X, ctrl.law.build.key if ctrl.law.build else "",
+                                    sc.name)
+        rows["dipctl exported C"] = (c_us, c_us, f"{c_note}; max |du| {c_err:.1e}"
+                                     if c_err is not None else c_note)
+        cn, en, nn = c_law(part, X, "", sc.name, flags=("-O2", "-march=native"))
+        rows["dipctl exported C (-march=native)"] = (cn, cn, f"{nn}; max |du| {en:.1e}"
+                                                     if en is not None else nn)
+        c32, e32, n32 = c_law(part, X, "", sc.name, precision="float")
+        rows["dipctl exported C (float)"] = (c32, c32, f"{n32}; max |du| {e32:.1e}"
+                                             if e32 is not None else n32)
+    pp = None if args.no_ppopt else ppopt_online(problem, X)
+    if pp is not None:
         rows.update(pp)
+    elif not args.no_ppopt:
+        print("PPOPT: not installed (pip install -e '.[bench]'); skipped", file=sys.stderr)
     Xq = X[: args.qp_states]
     H, F, G, W, S = problem.H, problem.F, problem.G, problem.W, problem.S
     lo = np.full(len(W), -1e30)
