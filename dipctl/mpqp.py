@@ -46,22 +46,24 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    of the multiplier segment; no such k: the facet bounds the feasible set). Those are the next
    round's candidates, so the work follows the number of regions and their facets, not the
    number of active-set combinations. A facet whose named neighbour is thin is crossed by a QP
-   at 4·tol beyond it (stepping over the sliver: on the full both-constraints problem this finds
-   58 of its 1681 regions); a facet whose named neighbours are all empty or fail LICQ (a
-   degenerate facet) by QPs at min(tol, ρ/2) and 4·tol beyond it. The points come free from
-   the facet certificates (6). Every evaluation is an independent task: large rounds run in
-   forked worker processes (``workers``), and the result does not depend on their number.
+   at 4·tol beyond it (stepping over the sliver: on the full both-constraints problem this
+   found 58 of its 1681 regions with engine version 2); a facet whose named neighbours are all
+   empty or fail LICQ (a degenerate facet) by QPs at min(tol, ρ/2) and 4·tol beyond it. The
+   points come free from the facet certificates (6). Every evaluation is an independent task:
+   large rounds run in forked worker processes (``workers``), and the result does not depend
+   on their number.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
    contains, and restart the walk from any active set not seen yet (``stats["repairs"]``).
 6. **Clean-up** of each kept region: rows that hold on the whole box are dropped without an LP;
    rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
-   through it); every other row gets one LP (max of its left-hand side over the other rows; the
-   maximiser gives the way out). Bounding boxes (2·nθ LPs) are kept for the point-location
-   tree. The law z(θ) is computed in the original coordinates by a null-space KKT solve with
-   iterative refinement (H⁻¹ is never formed).
+   through it); the bounding box (at most 2·nθ LPs: none for a box face a ray hit first) is
+   kept for the point-location tree, decides the box's own faces, and drops every row that
+   holds on all of it; every other row gets one LP (max of its left-hand side over the other
+   rows; the maximiser gives the way out). The law z(θ) is computed in the original
+   coordinates by a null-space KKT solve with iterative refinement (H⁻¹ is never formed).
 
 LPs are solved by daqp (a dual active-set solver in C, here in its proximal-point LP mode): a
-call costs ~50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's
+call costs ~12-50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's
 low-level interface). Every LP is feasible and bounded by construction, because daqp's
 infeasibility detection proved unreliable on the thin slabs (many nearly parallel rows) of the
 study's problem, and daqp's LP optimum is only a lower bound (its point is feasible, but it can
@@ -954,9 +956,9 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
     explored from. A facet whose candidates come back without a kept region is crossed by QPs
     at points just beyond it, from the facet's exit (:func:`_minimal_rows`): 4·tol beyond it
     when the neighbour is thin (the thin region is stepped over: on the full both-constraints
-    problem that finds 58 regions of 1681 that no facet of a kept region leads to directly;
-    32·tol as well found none more), and min(tol, reach/2) first when the candidates were
-    empty, rejected or failed LICQ (a degenerate facet).
+    problem that found 58 regions of 1681 with engine version 2 that no facet of a kept region
+    leads to directly; 32·tol as well found none more), and min(tol, reach/2) first when the
+    candidates were empty, rejected or failed LICQ (a degenerate facet).
     """
     max_regions, time_limit, progress = limits
     visited = state["visited"]
