@@ -34,7 +34,7 @@ hundreds):
 4. *One state*: first the previous state's region (the closed loop's common case): if x is
    deep inside it (every slack above ``_DEEP``), that region is the answer, with one matvec.
    This is exact because a region is used so only once no lower region is certified to reach
-   into it that deep (:meth:`FastLaw._warm_safe`, on the first such hit). Otherwise
+   into it that deep (:meth:`FastLaw._warm_safe`, built over the first such hits). Otherwise
    ``y = D x`` (one matvec), a plain-Python walk (list look-ups), the leaf's filters by
    ``bisect`` on plain lists with the masks as Python ints, then the surviving regions in
    ascending order, each checked with one matvec of its own rows (and its u0 row), the first
@@ -82,6 +82,9 @@ _F32_EPS = 1e-6
 _DEEP = 1e-5
 #: Random states (uniform in the box) that rank the regions by how often they hold a state.
 _SAMPLES = 20_000
+#: Pairs certified per one-state call while a region's certificate is being built (see
+#: FastLaw._warm_safe): about 1.5 ms of LPs at most in one call.
+_CERTIFY_PAIRS = 4
 
 
 def _face_rows(p):
@@ -467,7 +470,9 @@ class FastLaw:
                               np.empty(e - a, dtype=bool), float(self._law_g0[r]),
                               bytes(e - a), p.b[a:e] - _DEEP))
         self._last = -1  # the region of the previous state, if safe (see _u0_tree)
-        self._safe = {}  # region -> may a state deep inside it be settled there (_warm_safe)
+        # region -> True / False (may a state deep inside it be settled there), or the pairs
+        # still to certify (see _warm_safe)
+        self._safe = {}
 
     @classmethod
     def from_partition(cls, partition, **kwargs) -> FastLaw:
@@ -546,21 +551,30 @@ class FastLaw:
     def _warm_safe(self, r):
         """Whether no lower region reaches into region r deeper than _DEEP (so a state
         deep inside r belongs to r by the lowest-index rule): the tree's certified intervals
-        separate most lower regions from r, an LP certifies the rest
-        (:func:`dipctl.regions.certify_disjoint`). Computed once per region, the first time a
-        state is deep inside the previous state's region r (random states rarely are, but in
-        the largest regions; a closed loop is, in the few regions it stays in)."""
-        ok = self._safe.get(r)
-        if ok is None:
+        separate most lower regions from r, an LP certifies each of the others
+        (:func:`dipctl.regions.certify_disjoint`, ~0.4 ms a pair). Asked only when a state is
+        deep inside the previous state's region r (random states rarely are but in the largest
+        regions; a closed loop is, in the few regions it stays in). The LPs are spread over
+        such calls, _CERTIFY_PAIRS at a time, so that no call pays for all of them (a region
+        can have hundreds): until its certificate is complete, r is not used this way (the
+        call takes the ordinary search) and the answer is False.
+        """
+        todo = self._safe.get(r)
+        if todo is None:
             lo, hi = self._tree.lo, self._tree.hi
-            lower = np.arange(r)
-            near = lower[~((lo[:r] > hi[r]) | (hi[:r] < lo[r])).any(axis=1)]
-            p = self._partition
-            pairs = np.column_stack([near, np.full(len(near), r)])
-            ok = bool(_regions.certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper, pairs,
-                                                _DEEP).all())
-            self._safe[r] = ok
-        return ok
+            near = np.flatnonzero(~((lo[:r] > hi[r]) | (hi[:r] < lo[r])).any(axis=1))
+            todo = np.column_stack([near, np.full(len(near), r)])
+        if todo is True or todo is False:
+            return todo
+        p = self._partition
+        chunk, todo = todo[:_CERTIFY_PAIRS], todo[_CERTIFY_PAIRS:]
+        if not _regions.certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper, chunk,
+                                         _DEEP).all():
+            todo = False
+        elif not len(todo):
+            todo = True
+        self._safe[r] = todo
+        return todo is True
 
     def u0(self, x) -> float:
         """First move u0 at one state; NaN outside every region.
