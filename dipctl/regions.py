@@ -228,11 +228,16 @@ class SearchTree:
             rows = np.concatenate([np.arange(offsets[r], offsets[r + 1]) for r in cand])
             counts = offsets[cand + 1] - offsets[cand]
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            th = theta[group]
-            slack = b[rows, None] - A[rows] @ th.T
-            worst = np.minimum.reduceat(slack, starts, axis=0)
-            pick = choose_region(worst, tol)
-            out[group] = np.where(pick >= 0, cand[pick], -1)
+            Ar, br = A[rows], b[rows, None]
+            # Points in chunks: a leaf of a sliver partition can hold thousands of regions'
+            # rows, and (rows x points) slacks must stay within _BLOCK_ENTRIES.
+            step = max(1, _BLOCK_ENTRIES // len(rows))
+            for s in range(0, len(group), step):
+                part = group[s : s + step]
+                slack = br - Ar @ theta[part].T
+                worst = np.minimum.reduceat(slack, starts, axis=0)
+                pick = choose_region(worst, tol)
+                out[part] = np.where(pick >= 0, cand[pick], -1)
         return out
 
 
