@@ -185,3 +185,25 @@ def test_overlapping_regions_keep_the_lowest_index(study_partition, random_parts
         law = FastLaw.from_partition(q, **kw)
         check_same(q, law, X)
         check_same(q, law, states(q, 300))
+
+
+def test_closed_loop_paths_use_the_previous_region_and_match(random_parts):
+    # States along straight paths in small steps (as a closed loop moves): most calls are
+    # settled in the previous call's region once its certificate is complete; every answer
+    # is still Partition.locate's / evaluate's, also where the path crosses facets.
+    p = random_parts[0]
+    law = FastLaw.from_partition(p, single_block_rows=0)
+    assert law.uses_tree
+    rng = np.random.default_rng(3)
+    starts = rng.uniform(p.lower, p.upper, (6, p.ntheta))
+    ends = rng.uniform(p.lower, p.upper, (6, p.ntheta))
+    s = np.linspace(0.0, 1.0, 400)[:, None]
+    X = np.vstack([a + s * (b - a) for a, b in zip(starts, ends, strict=True)])
+    ref_i = np.asarray(p.locate(X))
+    ref_u = p.evaluate(X)[:, 0]
+    got_u = np.array([law.u0(x) for x in X])
+    np.testing.assert_array_equal(np.isnan(got_u), np.isnan(ref_u))
+    np.testing.assert_allclose(got_u, ref_u, rtol=0, atol=1e-9)
+    assert (ref_i >= 0).mean() > 0.5
+    # certificates were completed (so the one-matvec path really ran)
+    assert sum(v is True for v in law._safe.values()) >= 3
