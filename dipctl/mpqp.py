@@ -60,7 +60,7 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    kept for the point-location tree, decides the box's own faces, and drops every row that
    holds on all of it; every other row gets one LP (max of its left-hand side over the other
    rows; the maximiser gives the way out). The law z(θ) is computed in the original
-   coordinates by a null-space KKT solve with iterative refinement (H⁻¹ is never formed).
+   coordinates by a null-space KKT solve with iterative refinement in extended precision.
 
 LPs are solved by daqp (a dual active-set solver in C, here in its proximal-point LP mode): a
 call costs ~12-50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's
@@ -1354,7 +1354,7 @@ def _minimal_rows(R, r, n, counter, rays, ball):
        (redundant rows do not change it).
     3. Rays from its centre in random directions certify the rows they hit first as facets
        (vectorised, no solve).
-    4. The bounding box (2·nθ small LPs). A row that holds on the whole bounding box is
+    4. The bounding box (at most 2·nθ small LPs). A row that holds on the whole bounding box is
        redundant (no LP), and the box's own rows are decided with no LP of their own: the face
        θ̃_j ≤ 1 is redundant iff max θ̃_j over the polytope is below 1 (the polytope is
        convex, so if leaving the face out let θ̃_j exceed 1, the polytope itself would reach
@@ -1472,9 +1472,12 @@ def _affine_law(H, Fc, G, SW, rows):
 
     With z_Y = G_A⁺ (W_A + S_A θ) (least-norm) and N an orthonormal basis of the null space
     of G_A: z = z_Y + N z_N,  z_N = -(NᵀHN)⁻¹ Nᵀ (H z_Y + Fθ + c).
-    H⁻¹ is never formed (the study's H has cond ≈ 5e9), a fully active set (|A| = nz) gives z
-    from G_A alone, and two steps of iterative refinement with the KKT residual computed in
-    extended precision (``np.longdouble``) make the law accurate to the data's last digits.
+    A fully active set (|A| = nz) gives z from G_A alone. The pseudo-inverse and (NᵀHN)⁻¹
+    are formed explicitly (at most nz unknowns: matmuls cost a few µs where solver calls cost
+    tens), which alone would lose about cond·eps (NᵀHN = H for an empty active set, and the
+    study's H has cond ≈ 5e9: ~5e-7 relative); two steps of iterative refinement with the KKT
+    residual computed in extended precision (``np.longdouble``) each contract the error by
+    that factor, so the law is accurate to the data's last digits (tested against the QP).
 
     ``Fc`` = [F | c], shape (nz, nθ + 1), and ``SW`` = [S | W], shape (m, nθ + 1): the
     problem's affine data as [linear | constant].
