@@ -44,7 +44,9 @@ hundreds):
 5. *Batches* (:class:`_TreeBatch`): first the ordered pass of 3. over the most likely
    regions, then for the other states the same as 4., vectorised: the walk level by level,
    the filters by grid look-up, the surviving (state, region) pairs checked region by region
-   in float32 with the rounding bound (float64 where undecided).
+   in float32 with the rounding bound (float64 where undecided); a region of many rows first
+   with its screen, the 8 rows that reject most random states around it, so that the pairs
+   it surely rejects never meet its other rows (:meth:`_RegionChecks._screen`).
 
 The single-state methods write into buffers owned by the object, so one ``FastLaw`` must not
 be used from several threads at once (make one per thread with :meth:`FastLaw.from_partition`;
@@ -82,6 +84,10 @@ _F32_EPS = 1e-6
 _DEEP = 1e-5
 #: Random states (uniform in the box) that rank the regions by how often they hold a state.
 _SAMPLES = 20_000
+#: Rows of a region's screen in the batched checks (see _RegionChecks._screen; regions of at
+#: most twice as many rows have none), and the fewest states a region's check screens.
+_SCREEN_ROWS = 8
+_SCREEN_MIN_PAIRS = 16
 #: Pairs certified per one-state call while a region's certificate is being built (see
 #: FastLaw._warm_safe): about 1.5 ms of LPs at most in one call.
 _CERTIFY_PAIRS = 4
@@ -758,6 +764,34 @@ class _RegionChecks:
                 self.hi32.append((bt + eps).astype(np.float32))
                 self.deep32.append((bt - _DEEP - eps).astype(np.float32))
             self.W.append(P // 8)
+        self.screen = [self._screen(p, r) for r in range(int(p.n_regions))]
+
+    def _screen(self, p, r, samples=256):
+        """Columns of AT32[r] that reject most states near region r outside it (greedy over
+        random states in its bounding box, widened by half): (AT32 columns (ntheta, rows),
+        bt32 (rows,)) with rows = _SCREEN_ROWS, or None for a region of few rows. The
+        sliver-bounded regions of the constrained partitions have ~110 rows, of which two or
+        three (the slab's sides) reject nearly every such state, so most (state, region) pairs
+        are settled by 8 rows."""
+        rows = _SCREEN_ROWS
+        k = int(np.isfinite(self.bt[r]).sum())
+        if k <= 2 * rows or rows <= 0:
+            return None
+        lo, hi = p.bbox[r, 0], p.bbox[r, 1]
+        mid, half = 0.5 * (lo + hi), 0.75 * (hi - lo)
+        rng = np.random.default_rng(r)
+        S = np.clip(mid + half * rng.uniform(-1.0, 1.0, (samples, p.ntheta)), p.lower, p.upper)
+        V = S @ self.AT[r][:, :k] > self.bt[r][:k]
+        V = V[V.any(axis=1)]
+        chosen = []
+        while len(V) and len(chosen) < rows:
+            q = int(V.sum(axis=0).argmax())
+            chosen.append(q)
+            V = V[~V[:, q]]
+        if not chosen:
+            return None
+        cols = np.array(chosen)
+        return np.ascontiguousarray(self.AT32[r][:, cols]), self.bt32[r][cols]
 
     def near(self, X):
         """States these checks may handle: (n,) bool (inside the box with inbox=True, else
@@ -782,10 +816,27 @@ class _RegionChecks:
         which it surely does not hold within tol either (a row violated by more than tol):
         (n_r,) bool, (n_r,) bool. X (n, ntheta) float64, X32 its float32 copy, near =
         self.near(X)."""
+        e = self.eps[r]  # (with the subtraction's rounding, still within eps)
+        scr = self.screen[r]
+        if scr is not None and len(st) >= _SCREEN_MIN_PAIRS:
+            # The screen first: a state one of its rows surely violates is out (and beyond
+            # tol if by more than tol); only the others get every row.
+            Ss = X32[st] @ scr[0]
+            Ss -= scr[1]
+            ms = Ss.max(axis=1)
+            rest = np.flatnonzero(~(ms > e) | ~near[st])
+            inside = np.zeros(len(st), dtype=bool)
+            beyond = ms > self.tol32 + e
+            if len(rest):
+                inside[rest], beyond[rest] = self._inside_all_rows(r, X, X32, st[rest], near, e)
+            return inside, beyond
+        return self._inside_all_rows(r, X, X32, st, near, e)
+
+    def _inside_all_rows(self, r, X, X32, st, near, e):
+        """:meth:`inside` with every row of region r."""
         S = X32[st] @ self.AT32[r]  # (n_r, P)
         S -= self.bt32[r]
         m = S.max(axis=1)  # largest violation, float32 (NaN: undecided)
-        e = self.eps[r]  # (with the subtraction's rounding, still within eps)
         inside = m <= -e  # every row surely satisfied
         out = m > e  # some row surely violated
         beyond = (m > self.tol32 + e) & near[st]  # ... by more than tol
