@@ -46,7 +46,7 @@ hundreds):
    the filters by grid look-up, the surviving (state, region) pairs checked region by region
    in float32 with the rounding bound (float64 where undecided); a region of many rows first
    with its screen, the 8 rows that reject most random states around it, so that the pairs
-   it surely rejects never meet its other rows (:meth:`_RegionChecks._screen`).
+   it surely rejects never meet its other rows (:func:`_screen_rows`).
 
 The single-state methods write into buffers owned by the object, so one ``FastLaw`` must not
 be used from several threads at once (make one per thread with :meth:`FastLaw.from_partition`;
@@ -472,9 +472,13 @@ class FastLaw:
             a, e = int(off[r]), int(off[r + 1])
             M = np.vstack([p.A[a:e], self._law_F0[r][None]])
             buf = np.empty(e - a + 1)
+            srows = _screen_rows(p, r)
+            screen = None if srows is None else (
+                p.A[srows], p.b[srows] + _TIE, np.empty(len(srows)),
+                np.empty(len(srows), dtype=bool), bytes(len(srows)))
             self._reg.append((M, p.b[a:e] + _TIE, buf, buf[: e - a],
                               np.empty(e - a, dtype=bool), float(self._law_g0[r]),
-                              bytes(e - a), p.b[a:e] - _DEEP))
+                              bytes(e - a), p.b[a:e] - _DEEP, screen))
         self._last = -1  # the region of the previous state, if safe (see _u0_tree)
         # region -> True / False (may a state deep inside it be settled there), or the pairs
         # still to certify (see _warm_safe)
@@ -502,12 +506,18 @@ class FastLaw:
                 break
         return self._lists[li], m
 
-    def _tree_exact(self, x, y):
+    def _tree_exact(self, x, lst, m):
         """Region at one state by both rules of choose_region over the surviving regions
-        (which include every region within tol of x): the rare path, when none of them
-        really contains x. -1 if none is within tol."""
-        lst, m = self._survivors(y)
-        ids = [lst[j] for j in range(m.bit_length()) if m >> j & 1]
+        ``m`` of the leaf's list ``lst`` (which include every region within tol of x): the
+        rare path, when none of them really contains x. -1 if none is within tol. A region
+        whose screen (_screen_rows) shows a row violated by more than tol is not within tol."""
+        ids = []
+        reach = self.tol + 1e-9  # (a margin over the screen products' rounding)
+        for j in range(m.bit_length()):
+            if m >> j & 1:
+                scr = self._reg[lst[j]][8]
+                if scr is None or (scr[0] @ x - scr[1]).max() <= reach:
+                    ids.append(lst[j])
         if not ids:
             return -1
         off, A, b = self._offsets, self._A, self._b
@@ -522,10 +532,10 @@ class FastLaw:
         reg = self._reg
         if self._last >= 0:
             # Closed loop: the state is usually still in the previous state's region. Deep
-            # inside it (every slack above _DEEP) no other region can contain the state (they
-            # overlap by rounding only, ~1e-6 at most; `dipctl verify` checks overlaps), so that
-            # region is the answer by both rules, with one matvec.
-            M, _, buf, rows, viol, g, clear, bdeep = reg[self._last]
+            # inside it (every slack above _DEEP), and once no lower region is certified to
+            # reach that deep into it (_warm_safe), that region is the answer by both rules,
+            # with one matvec.
+            M, _, buf, rows, viol, g, clear, bdeep, _ = reg[self._last]
             _dot(M, x, buf)
             _greater(rows, bdeep, viol)
             if viol.tobytes() == clear and self._warm_safe(self._last):
@@ -534,10 +544,20 @@ class FastLaw:
                     return u
         y = _dot(self._D, x).tolist()
         lst, m = self._survivors(y)
+        m0 = m
         while m:
             low = m & -m
             r = lst[low.bit_length() - 1]
-            M, bt, buf, rows, viol, g, clear, _ = reg[r]
+            M, bt, buf, rows, viol, g, clear, _, scr = reg[r]
+            if scr is not None:
+                # The region's screen first (_screen_rows): one of its rows violated, and the
+                # region does not really contain x.
+                Ms, bs, sbuf, sviol, sclear = scr
+                _dot(Ms, x, sbuf)
+                _greater(sbuf, bs, sviol)
+                if sviol.tobytes() != sclear:
+                    m ^= low
+                    continue
             _dot(M, x, buf)
             _greater(rows, bt, viol)
             if viol.tobytes() == clear:  # no row violated (faster than viol.any())
@@ -549,7 +569,7 @@ class FastLaw:
             m ^= low
         if not math.isfinite(sum(y)):
             return self._nan
-        r = self._tree_exact(x, y)
+        r = self._tree_exact(x, lst, m0)
         if r < 0:
             return self._nan
         return float(self._law_F0[r] @ x) + self._reg[r][5]
@@ -627,16 +647,17 @@ class FastLaw:
             return -1 if j < 0 else blk.id_list[j]
         y = _dot(self._D, x).tolist()
         lst, m = self._survivors(y)
+        m0 = m
         while m:
             low = m & -m
             r = lst[low.bit_length() - 1]
-            M, bt, buf, rows, viol, _, clear, _ = self._reg[r]
+            M, bt, buf, rows, viol, _, clear, _, _ = self._reg[r]
             _dot(M, x, buf)
             _greater(rows, bt, viol)
             if viol.tobytes() == clear:
                 return r
             m ^= low
-        return self._tree_exact(x, y)
+        return self._tree_exact(x, lst, m0)
 
     # -- many states ---------------------------------------------------------------------------
     def locate_u0_batch(self, X):
@@ -717,6 +738,31 @@ class FastLaw:
                 "packed_rows": rows, "bytes": int(sum(b.M.nbytes * 2 for b in self._blocks))}
 
 
+def _screen_rows(p, r, samples=256):
+    """The rows of region r (indices into ``p.A``) that reject most states near it outside
+    it, _SCREEN_ROWS of them, chosen greedily over random states in its bounding box widened by
+    half; None for a region of at most twice as many rows. The sliver-bounded regions of the
+    constrained partitions have ~110 rows, of which two or three (the slab's sides) reject
+    nearly every such state, so a check that tries these rows first rarely needs the others.
+    """
+    rows = _SCREEN_ROWS
+    a, e = int(p.offsets[r]), int(p.offsets[r + 1])
+    if e - a <= 2 * rows or rows <= 0:
+        return None
+    lo, hi = p.bbox[r, 0], p.bbox[r, 1]
+    mid, half = 0.5 * (lo + hi), 0.75 * (hi - lo)
+    rng = np.random.default_rng(r)
+    S = np.clip(mid + half * rng.uniform(-1.0, 1.0, (samples, p.ntheta)), p.lower, p.upper)
+    V = S @ p.A[a:e].T > p.b[a:e] + _TIE
+    V = V[V.any(axis=1)]
+    chosen = []
+    while len(V) and len(chosen) < rows:
+        q = int(V.sum(axis=0).argmax())
+        chosen.append(a + q)
+        V = V[~V[:, q]]
+    return np.array(chosen, dtype=np.int64) if chosen else None
+
+
 class _RegionChecks:
     """Every region's rows for batched exact checks.
 
@@ -764,34 +810,15 @@ class _RegionChecks:
                 self.hi32.append((bt + eps).astype(np.float32))
                 self.deep32.append((bt - _DEEP - eps).astype(np.float32))
             self.W.append(P // 8)
-        self.screen = [self._screen(p, r) for r in range(int(p.n_regions))]
-
-    def _screen(self, p, r, samples=256):
-        """Columns of AT32[r] that reject most states near region r outside it (greedy over
-        random states in its bounding box, widened by half): (AT32 columns (ntheta, rows),
-        bt32 (rows,)) with rows = _SCREEN_ROWS, or None for a region of few rows. The
-        sliver-bounded regions of the constrained partitions have ~110 rows, of which two or
-        three (the slab's sides) reject nearly every such state, so most (state, region) pairs
-        are settled by 8 rows."""
-        rows = _SCREEN_ROWS
-        k = int(np.isfinite(self.bt[r]).sum())
-        if k <= 2 * rows or rows <= 0:
-            return None
-        lo, hi = p.bbox[r, 0], p.bbox[r, 1]
-        mid, half = 0.5 * (lo + hi), 0.75 * (hi - lo)
-        rng = np.random.default_rng(r)
-        S = np.clip(mid + half * rng.uniform(-1.0, 1.0, (samples, p.ntheta)), p.lower, p.upper)
-        V = S @ self.AT[r][:, :k] > self.bt[r][:k]
-        V = V[V.any(axis=1)]
-        chosen = []
-        while len(V) and len(chosen) < rows:
-            q = int(V.sum(axis=0).argmax())
-            chosen.append(q)
-            V = V[~V[:, q]]
-        if not chosen:
-            return None
-        cols = np.array(chosen)
-        return np.ascontiguousarray(self.AT32[r][:, cols]), self.bt32[r][cols]
+        # Screens (see _screen_rows) for the checks over all rows; with inbox=True the rows
+        # differ and no screen is used.
+        self.screen = [None] * int(p.n_regions)
+        for r in range(0 if inbox else int(p.n_regions)):
+            rows = _screen_rows(p, r)
+            if rows is not None:
+                cols = rows - off[r]
+                self.screen[r] = (np.ascontiguousarray(self.AT32[r][:, cols]),
+                                  self.bt32[r][cols])
 
     def near(self, X):
         """States these checks may handle: (n,) bool (inside the box with inbox=True, else

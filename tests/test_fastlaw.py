@@ -209,15 +209,17 @@ def test_closed_loop_paths_use_the_previous_region_and_match(random_parts):
     assert sum(v is True for v in law._safe.values()) >= 3
 
 
-def test_batched_screens_match(random_parts, monkeypatch):
-    # The batched checks try a few rows of each long region first (its screen); force screens
-    # of 2 rows on these small regions and screening for every region with any pair: same
-    # answers, also on facets and just outside them.
+def test_screens_match(random_parts, monkeypatch):
+    # The checks try a few rows of each long region first (its screen: one state and
+    # batches), and the nearest-within-tol rule skips the regions a screen row puts beyond
+    # tol. Force screens of 2 rows on these small regions, and screening for every region with
+    # any pair: same answers, also on facets and just outside them.
     monkeypatch.setattr(fastlaw, "_SCREEN_ROWS", 2)
     monkeypatch.setattr(fastlaw, "_SCREEN_MIN_PAIRS", 1)
     p = random_parts[2]
     law = FastLaw.from_partition(p, tree_options={"leaf_size": 8})
     batch = law._batch_search()
     assert sum(s is not None for s in batch.checks.screen) > p.n_regions // 2
+    assert sum(reg[8] is not None for reg in law._reg) > p.n_regions // 2
     X = np.vstack([states(p, 3000, seed=4), facet_points(p), facet_points(p, 0.5 * p.tol)])
     check_same(p, law, X)
