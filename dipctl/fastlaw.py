@@ -89,8 +89,8 @@ _SAMPLES = 20_000
 _SCREEN_ROWS = 8
 _SCREEN_MIN_PAIRS = 16
 #: Pairs certified per one-state call while a region's certificate is being built (see
-#: FastLaw._warm_safe): about 1.5 ms of LPs at most in one call.
-_CERTIFY_PAIRS = 4
+#: FastLaw._warm_safe): one LP, about 0.3 ms on the constrained partitions.
+_CERTIFY_PAIRS = 1
 
 
 def _face_rows(p):
@@ -578,7 +578,7 @@ class FastLaw:
         """Whether no lower region reaches into region r deeper than _DEEP (so a state
         deep inside r belongs to r by the lowest-index rule): the tree's certified intervals
         separate most lower regions from r, an LP certifies each of the others
-        (:func:`dipctl.regions.certify_disjoint`, ~0.4 ms a pair). Asked only when a state is
+        (:func:`dipctl.regions.certify_disjoint`, ~0.3 ms a pair). Asked only when a state is
         deep inside the previous state's region r (random states rarely are but in the largest
         regions; a closed loop is, in the few regions it stays in). The LPs are spread over
         such calls, _CERTIFY_PAIRS at a time, so that no call pays for all of them (a region

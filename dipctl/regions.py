@@ -876,7 +876,6 @@ def certify_disjoint(A, b, offsets, lower, upper, pairs, shrink):
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     ctr, hw = 0.5 * (upper + lower), 0.5 * (upper - lower)
     n = A.shape[1]
-    As, bs = A * hw, b - A @ ctr + _TIE
     eye = np.eye(n)
     box = np.hstack([np.vstack([eye, -eye]), np.zeros((2 * n, 1))])
     zmax = np.append(np.full(n, 1.0 + 1e-6), 3.0)  # |θ̃_j| and |t| over the feasible set
@@ -889,9 +888,13 @@ def certify_disjoint(A, b, offsets, lower, upper, pairs, shrink):
     for q, (i, j) in enumerate(np.asarray(pairs, dtype=np.int64)):
         ri = slice(offsets[i], offsets[i + 1])
         rj = slice(offsets[j], offsets[j + 1])
-        M = np.vstack([np.hstack([As[ri], np.ones((ri.stop - ri.start, 1))]),
-                       np.hstack([As[rj], np.ones((rj.stop - rj.start, 1))]), box, tmin])
-        c = np.concatenate([bs[ri], bs[rj] - shrink[rj], np.full(2 * n, 1.0 + 1e-6), [1.0]])
+        # The two regions' rows in the scaled box (only theirs: a call may be for one pair of
+        # a partition of 200,000 rows).
+        Ai, Aj = A[ri] * hw, A[rj] * hw
+        bi, bj = b[ri] - A[ri] @ ctr + _TIE, b[rj] - A[rj] @ ctr + _TIE
+        M = np.vstack([np.hstack([Ai, np.ones((ri.stop - ri.start, 1))]),
+                       np.hstack([Aj, np.ones((rj.stop - rj.start, 1))]), box, tmin])
+        c = np.concatenate([bi, bj - shrink[rj], np.full(2 * n, 1.0 + 1e-6), [1.0]])
         k = len(c)
         z, _, flag, info = daqp.solve(np.zeros((n + 1, n + 1)), obj, M, c, np.full(k, -1e30),
                                       np.zeros(k, dtype=np.int32), eps_prox=1e-2)
