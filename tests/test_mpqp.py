@@ -523,6 +523,20 @@ def test_search_tree_matches_brute_force():
     check_partition(part, n=1500)
 
 
+def test_search_tree_in_small_chunks_matches(monkeypatch):
+    # SearchTree.locate checks a leaf's points in chunks of at most _BLOCK_ENTRIES slacks:
+    # chunks of a few points give the same answers.
+    from dipctl import regions
+
+    H, F, G, W, S, lo, hi = study_problem(Nu=8)
+    part = solve_mpqp(H, F, G, W, S, lo, hi)
+    th = np.random.default_rng(5).uniform(lo, hi, (3000, 6))
+    ref = locate_all(part.A, part.b, part.offsets, th, part.tol)
+    monkeypatch.setattr(regions, "_BLOCK_ENTRIES", 500)
+    got = part.search_tree().locate(part.A, part.b, part.offsets, th, part.tol)
+    np.testing.assert_array_equal(got, ref)
+
+
 def test_locate_shapes_and_bad_input():
     part = solve_mpqp(
         np.eye(2), -np.eye(2), np.eye(2), [1.0, 1.0], np.zeros((2, 2)), [-2, -2], [2, 2]
@@ -536,3 +550,46 @@ def test_locate_shapes_and_bad_input():
         solve_mpqp(np.eye(1), np.eye(1), np.eye(1), [1.0], [[0.0]], [1.0], [1.0])
     with pytest.raises(ValueError, match="positive definite"):
         solve_mpqp(-np.eye(1), np.eye(1), np.eye(1), [1.0], [[0.0]], [0.0], [1.0])
+
+
+@pytest.mark.parametrize("cart_steps", [0, 10])
+def test_kept_rows_are_facets_and_bound_the_region_in_the_box(cart_steps):
+    # Each region's rows keep the region in the box (the box faces that are not facets were
+    # dropped as redundant, not lost; regions of radius >= 1e-4), and none is redundant (its
+    # LP maximum over the other rows reaches it; radius >= 1e-3): on thin slabs the engine's
+    # LPs keep rows they cannot prove redundant (both engine versions keep ~700 such rows in
+    # the ~1,000 thin regions of the cart-bounded problem below; harmless, the region is the
+    # same set). Independent LPs by scipy's HiGHS (without presolve, which declares some of
+    # these regions' nearly parallel rows infeasible).
+    from scipy.optimize import linprog
+
+    def lp_max(f, A, b):
+        """max f θ s.t. A θ <= b: (status, value); HiGHS's simplex without presolve, then
+        its interior-point method if that fails (some of these LPs need one or the other)."""
+        for method, opts in (("highs-ds", {"presolve": False}), ("highs-ipm", {})):
+            res = linprog(-f, A_ub=A, b_ub=b, bounds=[(None, None)] * len(f), method=method,
+                          options=opts)
+            if res.status in (0, 3):
+                return res.status, (None if res.fun is None else -res.fun)
+        return res.status, None
+
+    H, F, G, W, S, lo, hi = study_problem(Nu=5, cart_steps=cart_steps)
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-6 if cart_steps else 1e-9)
+    hw = 0.5 * (hi - lo)
+    checked = 0
+    for i in range(part.n_regions):
+        if part.chebyshev_radius[i] < 1e-4:
+            continue
+        checked += 1
+        rows = slice(part.offsets[i], part.offsets[i + 1])
+        A, b = part.A[rows] * hw, part.b[rows] - part.A[rows] @ (0.5 * (hi + lo))  # scaled
+        for q in range(len(b) if part.chebyshev_radius[i] >= 1e-3 else 0):
+            others = np.delete(np.arange(len(b)), q)
+            status, top = lp_max(A[q], A[others], b[others] + 1e-6)
+            # unbounded without row q, or a maximum that reaches its plane: a facet
+            assert status == 3 or top >= b[q] - 2e-6, (i, q)
+        for j in range(part.ntheta):
+            for sign in (1.0, -1.0):
+                status, top = lp_max(sign * np.eye(part.ntheta)[j], A, b)
+                assert status == 0 and top <= 1.0 + 1e-6, (i, j, sign)
+    assert checked >= 30
