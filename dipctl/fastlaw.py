@@ -84,8 +84,8 @@ _F32_EPS = 1e-6
 _DEEP = 1e-5
 #: Random states (uniform in the box) that rank the regions by how often they hold a state.
 _SAMPLES = 20_000
-#: Rows of a region's screen in the batched checks (see _RegionChecks._screen; regions of at
-#: most twice as many rows have none), and the fewest states a region's check screens.
+#: Rows of a region's screen (see _screen_rows; regions of at most twice as many rows have
+#: none), and the fewest states a batched check of a region screens first.
 _SCREEN_ROWS = 8
 _SCREEN_MIN_PAIRS = 16
 #: Pairs certified per one-state call while a region's certificate is being built (see
