@@ -74,8 +74,8 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
     theta2_deg: 4            # deg
   disturbances: []           # none in this case
 
-# The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a minute to
-# build on two cores; it is cached in regions_cache/ after the first run.
+# The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a
+# minute to build on two cores; it is cached in regions_cache/ after the first run.
 controllers: [lqr, mpc, empc]
 
 # Checked by `dipctl compare`. With the study's hold tail the hard QP loses feasibility along

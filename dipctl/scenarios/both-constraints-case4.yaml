@@ -75,8 +75,8 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
       set:
         cart: 0.1            # m (the caption of Fig. 7 says 0.01 m; its text says 0.1 m)
 
-# The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a minute to
-# build on two cores; it is cached in regions_cache/ after the first run.
+# The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a
+# minute to build on two cores; it is cached in regions_cache/ after the first run.
 controllers: [lqr, mpc, empc]
 
 # Checked by `dipctl compare`. With the study's hold tail the hard QP loses feasibility along
