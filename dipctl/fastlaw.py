@@ -542,13 +542,31 @@ class FastLaw:
                 u = float(buf[-1]) + g
                 if u - u == 0:
                     return u
+        r, direct = self._tree_search(x)
+        if r < 0:
+            return self._nan
+        if direct:  # the region's buffer holds F0 x
+            u = float(reg[r][2][-1]) + reg[r][5]
+            if u - u == 0:
+                self._last = r
+                return u
+            return self._nan  # (inf or NaN in x)
+        return float(self._law_F0[r] @ x) + reg[r][5]
+
+    def _tree_search(self, x):
+        """Region at one state by the tree: (region, direct). ``direct``: the region is the
+        first surviving one that really contains x, found by its own check (its buffer then
+        holds its rows' products and F0 x); else the region is by the second rule
+        (:meth:`_tree_exact`), -1 if none is within tol (or x is not finite).
+        """
+        reg = self._reg
         y = _dot(self._D, x).tolist()
         lst, m = self._survivors(y)
         m0 = m
         while m:
             low = m & -m
             r = lst[low.bit_length() - 1]
-            M, bt, buf, rows, viol, g, clear, _, scr = reg[r]
+            M, bt, buf, rows, viol, _, clear, _, scr = reg[r]
             if scr is not None:
                 # The region's screen first (_screen_rows): one of its rows violated, and the
                 # region does not really contain x.
@@ -561,18 +579,11 @@ class FastLaw:
             _dot(M, x, buf)
             _greater(rows, bt, viol)
             if viol.tobytes() == clear:  # no row violated (faster than viol.any())
-                u = float(buf[-1]) + g
-                if u - u == 0:
-                    self._last = r
-                    return u
-                return self._nan  # (inf or NaN in x)
+                return r, True
             m ^= low
         if not math.isfinite(sum(y)):
-            return self._nan
-        r = self._tree_exact(x, lst, m0)
-        if r < 0:
-            return self._nan
-        return float(self._law_F0[r] @ x) + self._reg[r][5]
+            return -1, False
+        return self._tree_exact(x, lst, m0), False
 
     def _warm_safe(self, r):
         """Whether no lower region reaches into region r deeper than _DEEP (so a state
@@ -645,19 +656,7 @@ class FastLaw:
             blk = self._blocks[0]
             j = blk.first(x)
             return -1 if j < 0 else blk.id_list[j]
-        y = _dot(self._D, x).tolist()
-        lst, m = self._survivors(y)
-        m0 = m
-        while m:
-            low = m & -m
-            r = lst[low.bit_length() - 1]
-            M, bt, buf, rows, viol, _, clear, _, _ = self._reg[r]
-            _dot(M, x, buf)
-            _greater(rows, bt, viol)
-            if viol.tobytes() == clear:
-                return r
-            m ^= low
-        return self._tree_exact(x, lst, m0)
+        return self._tree_search(x)[0]
 
     # -- many states ---------------------------------------------------------------------------
     def locate_u0_batch(self, X):
