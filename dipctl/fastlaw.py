@@ -468,11 +468,12 @@ class FastLaw:
         # F0 x), with its own buffers.
         self._reg = []
         off = self._offsets
+        screens = _partition_screens(p)
         for r in range(self.n_regions):
             a, e = int(off[r]), int(off[r + 1])
             M = np.vstack([p.A[a:e], self._law_F0[r][None]])
             buf = np.empty(e - a + 1)
-            srows = _screen_rows(p, r)
+            srows = screens[r]
             screen = None if srows is None else (
                 p.A[srows], p.b[srows] + _TIE, np.empty(len(srows)),
                 np.empty(len(srows), dtype=bool), bytes(len(srows)))
@@ -762,6 +763,19 @@ def _screen_rows(p, r, samples=256):
     return np.array(chosen, dtype=np.int64) if chosen else None
 
 
+def _partition_screens(p):
+    """:func:`_screen_rows` of every region, computed once per partition and kept in its
+    cache (the one-state search and the batched checks both use them)."""
+    cache = getattr(p, "_cache", None)
+    key = ("fastlaw_screens", _SCREEN_ROWS)
+    if cache is not None and key in cache:
+        return cache[key]
+    screens = [_screen_rows(p, r) for r in range(int(p.n_regions))]
+    if cache is not None:
+        cache[key] = screens
+    return screens
+
+
 class _RegionChecks:
     """Every region's rows for batched exact checks.
 
@@ -812,8 +826,7 @@ class _RegionChecks:
         # Screens (see _screen_rows) for the checks over all rows; with inbox=True the rows
         # differ and no screen is used.
         self.screen = [None] * int(p.n_regions)
-        for r in range(0 if inbox else int(p.n_regions)):
-            rows = _screen_rows(p, r)
+        for r, rows in enumerate([] if inbox else _partition_screens(p)):
             if rows is not None:
                 cols = rows - off[r]
                 self.screen[r] = (np.ascontiguousarray(self.AT32[r][:, cols]),
