@@ -8,7 +8,8 @@ Two tables.
 
    - dipctl ``empc`` from Python, one state per call (``ExplicitMPC.evaluate``), and the raw
      ``FastLaw.u0`` underneath it; the generic ``Partition.evaluate`` for reference;
-   - dipctl batched (``FastLaw.u0_batch`` over all states, per state);
+   - dipctl batched (``FastLaw.u0_batch`` over all states, per state; on all of numba's
+     threads, and on one);
    - the exported C law (``dipctl.export_c``, compiled with ``cc -O2``; its own timing loop);
    - PPOPT's ``Solution.evaluate`` and its numba point location, if ppopt is installed
      (``pip install -e '.[bench]'``);
@@ -19,9 +20,9 @@ Two tables.
    that all meet near the origin) and the cart-bounded problem (|cart_k| <= 0.5 on the first K
    predicted steps, hard, Nu = 3, tol 1e-6: K = 20 gives ~800 regions, K = 40 ~4500, most of
    them slivers), built once and kept in the region cache: the time to precompute the law
-   (search tree and batch search), one state per call (median and mean; the mean includes the
-   states in no region, which take the exact path) and batched (``--batch-states`` states per
-   call, best of 5).
+   (search tree and packed rows) and of the first call (loading the compiled kernel), one
+   state per call (median and mean) and batched (``--batch-states`` states per call, best of
+   5, on all of numba's threads and on one).
 
 Every state is drawn uniformly in the partition's box (seed 0). BLAS is limited to one thread.
 
@@ -135,8 +136,22 @@ def cart_bounded(steps):
                           "time_limit: 3600}\n")
 
 
+def batched_threads(fn, X, threads):
+    """:func:`batched` with numba's batched search limited to ``threads`` threads."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        return batched(fn, X, repeats=5)
+    finally:
+        numba.set_num_threads(before)
+
+
 def fastlaw_row(name, part, n_states, n_batch, load_seconds):
     """FastLaw's precompute time, one-state and batched cost on one partition (a dict)."""
+    import numba
+
     from dipctl.fastlaw import FastLaw
 
     rng = np.random.default_rng(0)
@@ -146,20 +161,16 @@ def fastlaw_row(name, part, n_states, n_batch, load_seconds):
     law = FastLaw.from_partition(part)
     t_law = time.perf_counter() - t0
     t0 = time.perf_counter()
-    law.u0_batch(Xb[:1])  # the batch search is built on first use
-    t_batch = time.perf_counter() - t0
+    law.u0_batch(Xb[:1])  # the first call loads (or compiles) the kernel
+    t_first = time.perf_counter() - t0
     med, mean = per_call(law.u0, X, warm=200)
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        law.u0_batch(Xb)
-        best = min(best, time.perf_counter() - t0)
     inside = float(np.mean(law.locate_batch(X) >= 0))
     st = law.stats
-    how = f"tree, {st['leaves']} leaves" if st["tree"] else "one block"
+    how = f"tree, {st['leaves']} leaves" if st["tree"] else "region by region"
     return {"partition": name, "regions": part.n_regions, "load_s": load_seconds,
-            "law_s": t_law, "batch_s": t_batch, "median": med, "mean": mean,
-            "batch": best / n_batch * 1e6, "inside": inside, "how": how}
+            "law_s": t_law, "first_s": t_first, "median": med, "mean": mean,
+            "batch": batched_threads(law.u0_batch, Xb, numba.config.NUMBA_NUM_THREADS),
+            "batch1": batched_threads(law.u0_batch, Xb, 1), "inside": inside, "how": how}
 
 
 def fastlaw_sizes(args, sc_part):
@@ -219,8 +230,13 @@ def main(argv=None):
     rows["dipctl FastLaw.u0"] = (*per_call(fast.u0, X), "one state")
     rows["dipctl Partition.evaluate (generic)"] = (*per_call(part.evaluate, X[:2000]),
                                                    "one state")
-    b = batched(fast.u0_batch, X)
-    rows["dipctl FastLaw.u0_batch"] = (b, b, f"{1 / b:.2f} M states/s")
+    import numba
+
+    nthreads = numba.config.NUMBA_NUM_THREADS
+    b = batched_threads(fast.u0_batch, X, nthreads)
+    rows[f"dipctl FastLaw.u0_batch ({nthreads} threads)"] = (b, b, f"{1 / b:.2f} M states/s")
+    b = batched_threads(fast.u0_batch, X, 1)
+    rows["dipctl FastLaw.u0_batch (1 thread)"] = (b, b, f"{1 / b:.2f} M states/s")
     if not args.no_c:
         c_us, c_err, c_note = c_law(part, X, ctrl.law.build.key if ctrl.law.build else "",
                                     sc.name)
@@ -263,13 +279,15 @@ def main(argv=None):
         for name, (med, mean, note) in rows.items():
             print(f"| {name:42s} | {fmt(med, '10.3f'):>10s} | {fmt(mean, '9.3f'):>9s} | {note}")
         print(f"\n# {size_title}")
-        print("| partition | regions | in a region | precompute s (tree, batch) | one state "
-              "median µs | mean µs | batched µs/state | M states/s | search |")
-        print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
+        print("| partition | regions | in a region | precompute s (law, first call) | one state "
+              "median µs | mean µs | batched µs/state | M states/s | batched, 1 thread | "
+              "search |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
         for r in sizes:
             print(f"| {r['partition']} | {r['regions']} | {r['inside']:.3f} | "
-                  f"{r['law_s']:.2f}, {r['batch_s']:.2f} | {r['median']:.2f} | "
-                  f"{r['mean']:.2f} | {r['batch']:.3f} | {1 / r['batch']:.2f} | {r['how']} |")
+                  f"{r['law_s']:.2f}, {r['first_s']:.2f} | {r['median']:.2f} | "
+                  f"{r['mean']:.2f} | {r['batch']:.3f} | {1 / r['batch']:.2f} | "
+                  f"{r['batch1']:.3f} | {r['how']} |")
         return rows, sizes
     console = Console(width=None if sys.stdout.isatty() else 150)
     table = Table(title=title, caption=machine)
@@ -282,15 +300,16 @@ def main(argv=None):
     console.print(table)
     table = Table(title=size_title, caption=machine)
     for col, just in (("partition", "left"), ("regions", "right"), ("in a region", "right"),
-                      ("precompute s\n(tree, batch)", "right"), ("one state\nmedian µs", "right"),
-                      ("one state\nmean µs", "right"), ("batched\nµs/state", "right"),
-                      ("M states/s", "right"), ("search", "left")):
+                      ("precompute s\n(law, first call)", "right"),
+                      ("one state\nmedian µs", "right"), ("one state\nmean µs", "right"),
+                      ("batched\nµs/state", "right"), ("M states/s", "right"),
+                      ("batched, 1 thread\nµs/state", "right"), ("search", "left")):
         table.add_column(col, justify=just)
     for r in sizes:
         table.add_row(r["partition"], str(r["regions"]), f"{r['inside']:.3f}",
-                      f"{r['law_s']:.2f}, {r['batch_s']:.2f}", f"{r['median']:.2f}",
+                      f"{r['law_s']:.2f}, {r['first_s']:.2f}", f"{r['median']:.2f}",
                       f"{r['mean']:.2f}", f"{r['batch']:.3f}", f"{1 / r['batch']:.2f}",
-                      r["how"])
+                      f"{r['batch1']:.3f}", r["how"])
     console.print(table)
     return rows, sizes
 

@@ -1,9 +1,10 @@
 """FastLaw (dipctl.fastlaw) gives the same u0 and region as Partition.evaluate / locate.
 
-Both paths (one block for small partitions, the oblique tree for large ones; forced on small
-partitions here), one state and batches, at states where a wrong search fails first: on shared
-facets (the lowest index wins), just outside facets (the nearest region within tol), on the
-tree's split hyperplanes, in gaps, outside the box, non-finite.
+Both searches (region by region for small partitions, the oblique tree for large ones; forced
+on small partitions here), one state and batches (serial and on several threads), at states
+where a wrong search fails first: on shared facets (the lowest index wins), just outside
+facets (the nearest region within tol), on the tree's split hyperplanes, in gaps, outside the
+box, non-finite.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def test_study_partition_tree_path_matches(study_partition):
     # Force the tree path on the small partition: same answers.
     p = study_partition
     for options in ({}, {"leaf_size": 2}):
-        law = FastLaw.from_partition(p, single_block_rows=0, tree_options=options)
+        law = FastLaw.from_partition(p, max_sequential=0, tree_options=options)
         assert law.uses_tree
         check_same(p, law, states(p, 2000))
 
@@ -92,7 +93,7 @@ TREES = [(0, None), (0, {"leaf_size": 4}), (1, {"leaf_size": 10**6}),
 def test_random_partitions_match(random_parts, seed, options):
     p = random_parts[seed]
     assert p.n_regions > 100
-    law = FastLaw.from_partition(p, single_block_rows=0, tree_options=options)
+    law = FastLaw.from_partition(p, max_sequential=0, tree_options=options)
     assert law.uses_tree
     check_same(p, law, states(p, 1500, seed=seed))
 
@@ -106,7 +107,7 @@ def test_points_on_facets(study_partition, random_parts):
     shared = (np.minimum.reduceat(p.b[:, None] - p.A @ X.T, p.offsets[:-1], axis=0)
               >= -p.tol).sum(axis=0) > 1
     assert shared.sum() > 10
-    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=0)):
+    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, max_sequential=0)):
         check_same(p, law, X)
     q = random_parts[1]
     check_same(q, FastLaw.from_partition(q, tree_options={"leaf_size": 4}), facet_points(q))
@@ -120,7 +121,7 @@ def test_points_just_outside_facets(study_partition, random_parts, push):
         X = facet_points(p, push * p.tol)
         if push < 1:  # (some projections fall beyond the facet's own edges)
             assert (np.asarray(p.locate(X)) >= 0).mean() > 0.8
-        for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=0)):
+        for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, max_sequential=0)):
             check_same(p, law, X)
 
 
@@ -132,7 +133,7 @@ def test_points_on_tree_splits(random_parts):
 
 def test_empty_and_outside(random_parts):
     p = random_parts[0]
-    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, single_block_rows=10**9)):
+    for law in (FastLaw.from_partition(p), FastLaw.from_partition(p, max_sequential=10**9)):
         far = np.full(p.ntheta, 10.0)
         assert np.isnan(law.u0(far)) and law.locate(far) == -1
         assert np.isnan(law.u0(np.full(p.ntheta, np.nan)))
@@ -149,14 +150,33 @@ def test_empty_and_outside(random_parts):
             law.u0_batch(np.zeros((3, p.ntheta + 1)))
 
 
-def test_batches_in_chunks(study_partition, random_parts, monkeypatch):
-    # Chunking of long batches does not change anything.
-    monkeypatch.setattr(fastlaw._SmallBatch, "chunk", 100)
-    monkeypatch.setattr(fastlaw._TreeBatch, "chunk", 100)
+def test_batches_serial_and_threaded(study_partition, random_parts, monkeypatch):
+    # Short batches run on one thread, long ones in chunks on numba's threads; chunks of a few
+    # states (and a threshold of 1) change nothing.
     for p in (study_partition, random_parts[1]):
         law = FastLaw.from_partition(p)
         X = states(p, 700)
-        np.testing.assert_array_equal(law.locate_batch(X), p.locate(X))
+        ref = np.asarray(p.locate(X))
+        np.testing.assert_array_equal(law.locate_batch(X), ref)
+        monkeypatch.setattr(fastlaw, "_PARALLEL_STATES", 1)
+        monkeypatch.setattr(fastlaw, "_CHUNK", 7)
+        np.testing.assert_array_equal(law.locate_batch(X), ref)
+        monkeypatch.undo()
+
+
+def test_rows_are_ordered_and_box_faces_last(random_parts, study_partition):
+    # The packed rows are each region's own rows, permuted (the search reads them in this
+    # order), with the box faces after `core`; the box faces hold at every state of the box.
+    for p in (study_partition, random_parts[0]):
+        face = fastlaw._face_rows(p)
+        assert face.any() and not face.all()
+        X = np.random.default_rng(0).uniform(p.lower, p.upper, (2000, p.ntheta))
+        assert (X @ p.A[face].T <= p.b[face] + 1e-12).all()
+        for r in range(p.n_regions):
+            rows, m = fastlaw._row_order(p, r, face)
+            a, e = p.offsets[r], p.offsets[r + 1]
+            np.testing.assert_array_equal(np.sort(rows), np.arange(a, e))
+            assert not face[rows[:m]].any() and face[rows[m:]].all()
 
 
 def test_overlapping_regions_keep_the_lowest_index(study_partition, random_parts):
@@ -187,12 +207,11 @@ def test_overlapping_regions_keep_the_lowest_index(study_partition, random_parts
         check_same(q, law, states(q, 300))
 
 
-def test_closed_loop_paths_use_the_previous_region_and_match(random_parts):
-    # States along straight paths in small steps (as a closed loop moves): most calls are
-    # settled in the previous call's region once its certificate is complete; every answer
-    # is still Partition.locate's / evaluate's, also where the path crosses facets.
+def test_closed_loop_paths_match(random_parts):
+    # States along straight paths in small steps (as a closed loop moves), one call each:
+    # every answer is Partition.locate's / evaluate's, also where the path crosses facets.
     p = random_parts[0]
-    law = FastLaw.from_partition(p, single_block_rows=0)
+    law = FastLaw.from_partition(p, max_sequential=0)
     assert law.uses_tree
     rng = np.random.default_rng(3)
     starts = rng.uniform(p.lower, p.upper, (6, p.ntheta))
@@ -205,21 +224,4 @@ def test_closed_loop_paths_use_the_previous_region_and_match(random_parts):
     np.testing.assert_array_equal(np.isnan(got_u), np.isnan(ref_u))
     np.testing.assert_allclose(got_u, ref_u, rtol=0, atol=1e-9)
     assert (ref_i >= 0).mean() > 0.5
-    # certificates were completed (so the one-matvec path really ran)
-    assert sum(v is True for v in law._safe.values()) >= 3
-
-
-def test_screens_match(random_parts, monkeypatch):
-    # The checks try a few rows of each long region first (its screen: one state and
-    # batches), and the nearest-within-tol rule skips the regions a screen row puts beyond
-    # tol. Force screens of 2 rows on these small regions, and screening for every region with
-    # any pair: same answers, also on facets and just outside them.
-    monkeypatch.setattr(fastlaw, "_SCREEN_ROWS", 2)
-    monkeypatch.setattr(fastlaw, "_SCREEN_MIN_PAIRS", 1)
-    p = random_parts[2]
-    law = FastLaw.from_partition(p, tree_options={"leaf_size": 8})
-    batch = law._batch_search()
-    assert sum(s is not None for s in batch.checks.screen) > p.n_regions // 2
-    assert sum(reg[8] is not None for reg in law._reg) > p.n_regions // 2
-    X = np.vstack([states(p, 3000, seed=4), facet_points(p), facet_points(p, 0.5 * p.tol)])
-    check_same(p, law, X)
+    np.testing.assert_array_equal([law.locate(x) for x in X], ref_i)
