@@ -16,10 +16,7 @@ contains θ; in the band of width tol around the partition, the nearest region; 
   boxes, then checks only the candidates' rows (:meth:`Partition.locate` on large partitions).
 - :class:`HyperplaneTree` narrows them with oblique splits along the regions' own facet normals
   and per-leaf interval filters, to ~2 candidates where bounding boxes leave tens to hundreds
-  (thin and wedge-shaped regions); :mod:`dipctl.fastlaw` walks it.
-
-:func:`certify_disjoint` proves that no region reaches into another's interior (what lets a
-search stop at the first region a state is deep inside).
+  (thin and wedge-shaped regions); :mod:`dipctl.fastlaw` walks it (compiled).
 """
 
 from __future__ import annotations
@@ -308,13 +305,7 @@ class HyperplaneTree:
         ... and masks ``masks[mask_start[f]:mask_start[f + 1]]``, ``len(points) + 1`` of
         ``filter_words[leaf]`` words each: a state goes to mask
         ``bisect_right(points, y[d])``; bit ``j`` of word ``w`` is region
-        ``64 w + j`` of the leaf's list. (More masks follow, for the grid.)
-    grid_lo, grid_scale : ndarray, shape (n_leaves * n_filter,)
-    grid_mask : ndarray of int32, shape (n_leaves * n_filter, G + 2)
-        The same look-up without a binary search (batches): cell
-        ``c = clip(floor((y - grid_lo) * grid_scale) + 1, 0, G + 1)`` uses mask
-        ``grid_mask[f, c]`` of the filter, a superset of the segment's mask (a cell holding
-        breakpoints, widened by one segment each side against rounding, takes the union).
+        ``64 w + j`` of the leaf's list.
     stats : dict
         Sizes and build times.
     """
@@ -336,9 +327,6 @@ class HyperplaneTree:
     filter_points: np.ndarray
     mask_start: np.ndarray
     masks: np.ndarray
-    grid_lo: np.ndarray
-    grid_scale: np.ndarray
-    grid_mask: np.ndarray
     stats: dict
 
     @staticmethod
@@ -737,7 +725,7 @@ def _build_interval_tree(lo, hi, leaf_size, max_depth, max_items):
     }
 
 
-def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
+def _leaf_filters(lo, hi, lists, n_filter, max_segments):
     """Interval filters of every leaf (see :class:`HyperplaneTree`).
 
     Directions are chosen greedily per leaf to minimise the expected number of survivors for
@@ -750,23 +738,16 @@ def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
     lists : list of ndarray of int
         The regions of each leaf (ascending).
     n_filter, max_segments : int
-    grid_cells : int
-        Cells of the uniform grid that maps y to a mask without a binary search (batches).
 
     Returns
     -------
     dict with ``filter_dims``, ``filter_words``, ``filter_start``, ``filter_points``,
-    ``mask_start``, ``masks``, ``grid_lo``, ``grid_scale``, ``grid_mask`` (see
-    :class:`HyperplaneTree`).
+    ``mask_start``, ``masks`` (see :class:`HyperplaneTree`).
     """
     n_leaves = len(lists)
-    G = grid_cells
     dims = np.full((n_leaves, n_filter), -1, dtype=np.int64)
     words = np.zeros(n_leaves, dtype=np.int64)
     points, masks, pstart, mstart = [], [], [0], [0]
-    grid_lo = np.zeros(n_leaves * n_filter)
-    grid_scale = np.zeros(n_leaves * n_filter)
-    grid_mask = np.zeros((n_leaves * n_filter, G + 2), dtype=np.int32)
     for li, ids in enumerate(lists):
         k = len(ids)
         W = max(1, -(-k // 64))
@@ -787,7 +768,6 @@ def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
                 alive = alive * frac[:, d]
         dims[li, : len(chosen)] = chosen
         for slot in range(n_filter):
-            f = li * n_filter + slot
             if slot >= len(chosen):
                 pstart.append(pstart[-1])
                 mstart.append(mstart[-1])
@@ -803,31 +783,7 @@ def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
             cover = np.zeros((len(bp) + 1, 64 * W), dtype=bool)
             cover[1:, :k] = ((L[:, d][None, :] <= seg_hi[:, None])
                              & (H[:, d][None, :] >= seg_lo[:, None]))
-            # Uniform grid over [bp[0], bp[-1]]: cell c >= 1 covers [g0 + (c-1) h, g0 + c h]
-            # (widened by 1e-6 h: the rounding of (y - g0) * scale is far smaller), and uses
-            # the mask of its segment, or for a cell holding breakpoints the union of its
-            # segments' masks (appended after them); cell 0 is below bp[0], G + 1 above.
-            g0, h = float(bp[0]), float(bp[-1] - bp[0]) / G
-            scale = 1.0 / h if h > 0 else 0.0
-            edges = g0 + h * np.arange(G + 1)
-            first = np.searchsorted(bp, edges[:-1] - 1e-6 * h, side="right")
-            last = np.searchsorted(bp, edges[1:] + 1e-6 * h, side="right")
-            base = len(bp) + 2
-            keys, inv = np.unique(first * base + last, return_inverse=True)
-            spans = np.stack([keys // base, keys % base], axis=1)
-            one = spans[:, 0] == spans[:, 1]
-            count = np.cumsum(cover, axis=0)  # union of segments a..e: count[e] - count[a-1]
-            multi = spans[~one]
-            union = (count[multi[:, 1]] - count[np.maximum(multi[:, 0] - 1, 0)]
-                     + cover[multi[:, 0]]) > 0
-            row_of_span = np.empty(len(spans), dtype=np.int64)
-            row_of_span[one] = spans[one, 0]
-            row_of_span[~one] = len(bp) + 1 + np.arange(len(multi))
-            rows = np.vstack([cover, union]) if len(multi) else cover
-            cell = np.concatenate([[0], row_of_span[inv], [len(bp)]])
-            grid_lo[f], grid_scale[f] = g0, scale
-            grid_mask[f] = cell
-            mw = np.packbits(rows, axis=1, bitorder="little").view("<u8")
+            mw = np.packbits(cover, axis=1, bitorder="little").view("<u8")
             points.append(bp)
             masks.append(mw.astype(np.uint64).ravel())
             pstart.append(pstart[-1] + len(bp))
@@ -839,79 +795,4 @@ def _leaf_filters(lo, hi, lists, n_filter, max_segments, grid_cells=2048):
         "filter_points": np.concatenate(points) if points else np.zeros(0),
         "mask_start": np.array(mstart, dtype=np.int64),
         "masks": np.concatenate(masks) if masks else np.zeros(0, dtype=np.uint64),
-        "grid_lo": grid_lo,
-        "grid_scale": grid_scale,
-        "grid_mask": grid_mask,
     }
-
-
-def certify_disjoint(A, b, offsets, lower, upper, pairs, shrink):
-    """Certify, for each pair (i, j), that no point really inside region i is deep inside j.
-
-    "Really inside i": ``A_i θ <= b_i + 1e-12`` (the rule of :func:`choose_region`); "deep
-    inside j": ``A_j θ <= b_j + 1e-12 - shrink`` (scaled units; ``shrink`` is a number or one
-    per row of the partition). Regions of a partition have
-    disjoint interiors, so this holds for every pair with ``shrink`` above the overlap left by
-    rounding; the certificate makes a search that stops at the first region a state is deep
-    inside exact without that assumption.
-
-    Each pair is one LP, max t s.t. ``A_i θ̃ + t <= b_i'``, ``A_j θ̃ + t <= b_j' - shrink``,
-    ``t >= -1``, in the box (daqp, then non-negative least squares on its active rows for
-    accurate multipliers); weak duality bounds t by ``λ⁺ · c + Σ |residual| z_max`` for any
-    ``λ⁺ >= 0``, and the pair is certified when that bound is negative.
-
-    Parameters
-    ----------
-    A, b, offsets, lower, upper : the partition's rows and box (see :func:`locate_all`).
-    pairs : ndarray of int, shape (n_pairs, 2)
-    shrink : float or ndarray, shape (total_rows,)
-
-    Returns
-    -------
-    ndarray of bool, shape (n_pairs,)
-    """
-    import daqp
-    from scipy.optimize import nnls
-
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    ctr, hw = 0.5 * (upper + lower), 0.5 * (upper - lower)
-    n = A.shape[1]
-    eye = np.eye(n)
-    box = np.hstack([np.vstack([eye, -eye]), np.zeros((2 * n, 1))])
-    zmax = np.append(np.full(n, 1.0 + 1e-6), 3.0)  # |θ̃_j| and |t| over the feasible set
-    tmin = np.zeros((1, n + 1))
-    tmin[0, n] = -1.0
-    obj = np.zeros(n + 1)
-    obj[n] = -1.0  # daqp minimises: -t
-    shrink = np.broadcast_to(np.asarray(shrink, dtype=float), b.shape)
-    out = np.zeros(len(pairs), dtype=bool)
-    for q, (i, j) in enumerate(np.asarray(pairs, dtype=np.int64)):
-        ri = slice(offsets[i], offsets[i + 1])
-        rj = slice(offsets[j], offsets[j + 1])
-        # The two regions' rows in the scaled box (only theirs: a call may be for one pair of
-        # a partition of 200,000 rows).
-        Ai, Aj = A[ri] * hw, A[rj] * hw
-        bi, bj = b[ri] - A[ri] @ ctr + _TIE, b[rj] - A[rj] @ ctr + _TIE
-        M = np.vstack([np.hstack([Ai, np.ones((ri.stop - ri.start, 1))]),
-                       np.hstack([Aj, np.ones((rj.stop - rj.start, 1))]), box, tmin])
-        c = np.concatenate([bi, bj - shrink[rj], np.full(2 * n, 1.0 + 1e-6), [1.0]])
-        k = len(c)
-        z, _, flag, info = daqp.solve(np.zeros((n + 1, n + 1)), obj, M, c, np.full(k, -1e30),
-                                      np.zeros(k, dtype=np.int32), eps_prox=1e-2)
-        if flag != 1:
-            continue
-        e_t = -obj
-        lams = [np.maximum(info["lam"], 0.0)]
-        act = np.flatnonzero(c - M @ z <= 1e-7)
-        if len(act):
-            lam_a, _ = nnls(M[act].T, e_t)
-            full = np.zeros(k)
-            full[act] = lam_a
-            lams.append(full)
-        for lam in lams:
-            res = e_t - M.T @ lam
-            bound = lam @ c + np.abs(res) @ zmax
-            if bound + 1e-12 * (1.0 + np.abs(lam) @ np.abs(c)) < 0.0:
-                out[q] = True
-                break
-    return out

@@ -1,4 +1,4 @@
-"""The oblique search tree (dipctl.regions.HyperplaneTree) and the disjointness certificate.
+"""The oblique search tree (dipctl.regions.HyperplaneTree).
 
 A tree may let too many regions survive for a state (they are checked exactly) but never too
 few: every region within tol of a state must survive its leaf's filters. These tests check
@@ -16,7 +16,7 @@ import pytest
 from cases import facet_points, random_partition
 from scipy.optimize import linprog
 
-from dipctl.regions import HyperplaneTree, certify_disjoint, locate_all
+from dipctl.regions import HyperplaneTree, locate_all
 
 
 @pytest.fixture(scope="module")
@@ -152,29 +152,3 @@ def test_nonfinite_and_far_states(parts):
     X = np.zeros((4, p.ntheta))
     X[0, 0], X[1, 1], X[2, 2], X[3] = np.nan, np.inf, 1e300, -1e300
     np.testing.assert_array_equal(tree.locate(p.A, p.b, p.offsets, X, p.tol), -1)
-
-
-def test_certificates_are_sound(parts):
-    # Certified pairs really are disjoint (an LP finds no point in both); a region and itself,
-    # and regions widened into each other, are never certified.
-    p = parts[0]
-    rng = np.random.default_rng(1)
-    i = rng.integers(p.n_regions, size=60)
-    j = rng.integers(p.n_regions, size=60)
-    pairs = np.stack([i, j], axis=1)
-    for shrink in (1e-6, -0.05):
-        ok = certify_disjoint(p.A, p.b, p.offsets, p.lower, p.upper, pairs, shrink)
-        assert not ok[i == j].any()
-        for (a, c), certified in zip(pairs, ok, strict=True):
-            if not certified:
-                continue
-            ra, rc = slice(p.offsets[a], p.offsets[a + 1]), slice(p.offsets[c], p.offsets[c + 1])
-            res = linprog(np.zeros(p.ntheta), A_ub=np.vstack([p.A[ra], p.A[rc]]),
-                          b_ub=np.concatenate([p.b[ra] + 1e-12, p.b[rc] + 1e-12 - shrink]),
-                          bounds=list(zip(p.lower - 1, p.upper + 1, strict=True)),
-                          method="highs")
-            assert res.status == 2  # infeasible
-        if shrink > 0:
-            assert ok[i != j].mean() > 0.95
-        else:
-            assert not ok.all()
