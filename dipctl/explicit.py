@@ -117,7 +117,7 @@ class ExplicitLaw:
 
     @functools.cached_property
     def fast(self) -> FastLaw:
-        """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; one per thread)."""
+        """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; thread-safe)."""
         return FastLaw.from_partition(self.partition)
 
     def evaluate(self, x):

@@ -80,6 +80,7 @@ for _j in range(64):
     _CTZ[((1 << _j) * 0x03F79D71B4CB0A89 % 2**64) >> 58] = _j
 del _j
 _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
+_F64 = np.dtype(np.float64)
 
 
 def partition_tree(partition, **options) -> _regions.HyperplaneTree:
@@ -430,9 +431,9 @@ class FastLaw:
 
     def _state(self, x):
         """x as a contiguous float64 (ntheta,) array (copied only when it is not one)."""
-        if type(x) is not np.ndarray or x.dtype != np.float64 or not x.flags.c_contiguous:
+        if type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous:
             x = np.ascontiguousarray(x, dtype=np.float64)
-        if x.shape != (self.ntheta,):
+        if x.ndim != 1 or x.shape[0] != self.ntheta:
             raise ValueError(f"x must have shape ({self.ntheta},), got {x.shape}")
         return x
 
