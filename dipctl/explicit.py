@@ -169,14 +169,13 @@ class ExplicitMPC:
             u = self.soft_law.evaluate(x)
             if not np.isnan(u[0]):
                 return u
-        if self.fallback == "nearest":
+        if self.fallback == "nearest" and np.isfinite(x).all():
             # The region whose most violated facet is violated least (scaled slacks: the
             # distance to the region in the scaled box, for a state beyond one facet). The law
             # is continuous, so in a dropped sliver next to it the error is about its slope
             # times that distance.
             p = self.law.partition
-            worst = np.minimum.reduceat(p.b - p.A @ x, p.offsets[:-1])
-            i = int(np.argmax(worst))
+            i = self.law.fast.nearest(x)
             return (p.law_F[i] @ x + p.law_g[i])[:1]
         return -(self.law.problem.lqr.K @ x)
 

@@ -384,6 +384,31 @@ def _run_one(x, F, I, U, H):  # noqa: E741
     return idx[0], u[0]
 
 
+@numba.njit(cache=True, nogil=True)
+def _nearest(x, F, I, H):  # noqa: E741
+    """The region whose smallest slack at x (ntheta,), contiguous and finite, is largest
+    (lowest on ties), over every region and all its rows: -1 only for an empty partition."""
+    n = H[0]
+    f, i = H[_H_F:_H_I], H[_H_I:]
+    A = F[f[_F_A] : f[_F_A + 1]].reshape((-1, n))
+    bt = F[f[_F_BT] : f[_F_BT + 1]]
+    offsets = I[i[_I_OFF] : i[_I_OFF + 1]]
+    best, best_worst = -1, -np.inf
+    for c in range(offsets.shape[0] - 1):
+        worst = np.inf
+        for q in range(offsets[c], offsets[c + 1]):
+            t = bt[q]
+            for j in range(n):
+                t -= A[q, j] * x[j]
+            if t < worst:
+                worst = t
+                if worst <= best_worst:
+                    break  # (rows in rejection order: most regions stop at the first)
+        if worst > best_worst:
+            best, best_worst = c, worst
+    return best
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _run_parallel(X, F, I, U, H, idx, u, chunk):  # noqa: E741
     """:func:`_run` over all states, in chunks of ``chunk`` states spread over numba's
@@ -450,6 +475,15 @@ class FastLaw:
     def locate(self, x) -> int:
         """Region index at one state (lowest on shared facets), -1 outside."""
         return int(_run_one(self._state(x), *self._args)[0])
+
+    def nearest(self, x) -> int:
+        """The region nearest to a finite state x anywhere, in or out of the partition: the
+        one whose most violated row (scaled slack) is violated least, lowest on ties
+        (``argmax`` of ``min(b - A x)`` per region); -1 for an empty partition."""
+        x = self._state(x)
+        if not np.isfinite(x).all():
+            raise ValueError("x must be finite")
+        return int(_nearest(x, self._packed.F, self._packed.I, self._packed.H))
 
     def locate_u0_batch(self, X):
         """Region index and u0 of every state.

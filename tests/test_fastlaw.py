@@ -225,3 +225,21 @@ def test_closed_loop_paths_match(random_parts):
     np.testing.assert_allclose(got_u, ref_u, rtol=0, atol=1e-9)
     assert (ref_i >= 0).mean() > 0.5
     np.testing.assert_array_equal([law.locate(x) for x in X], ref_i)
+
+
+def test_nearest_region_anywhere(study_partition, random_parts):
+    # FastLaw.nearest (the `nearest` fallback) is the argmax over all regions of the smallest
+    # slack, inside the box, far outside it and on facets.
+    for p in (study_partition, random_parts[2]):
+        law = FastLaw.from_partition(p)
+        X = np.vstack([states(p, 1000, seed=7, widen=2.0), facet_points(p)[:300]])
+        worst = np.minimum.reduceat(p.b[:, None] - p.A @ X.T, p.offsets[:-1], axis=0)
+        ref = np.argmax(worst, axis=0)
+        got = np.array([law.nearest(x) for x in X])
+        # (the same up to ties broken by rounding, on shared facets: then both are as near)
+        diff = got != ref
+        np.testing.assert_allclose(worst[got, np.arange(len(X))][diff],
+                                   worst[ref, np.arange(len(X))][diff], rtol=0, atol=1e-12)
+        assert diff[:1000].mean() < 0.01
+        with pytest.raises(ValueError):
+            law.nearest(np.full(p.ntheta, np.nan))
