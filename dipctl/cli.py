@@ -498,7 +498,7 @@ def export_c_cmd(
             markup=False, highlight=False)
     for p in paths:
         o.print(f"  wrote {p}", markup=False, highlight=False)
-    o.print(f"  test: cc -std=c99 -O2 -o law {paths[1]} {paths[2]} -lm && ./law < states.txt",
+    o.print(f"  test: cc -std=c99 -O2 -o law {paths[1]} {paths[2]} && ./law < states.txt",
             markup=False, highlight=False)
 
 
