@@ -59,9 +59,9 @@ _CHUNK = 1024
 _ORDER_SAMPLES = 256
 
 # Layout of the packed arrays (_pack): the float parts one after the other in F, the int
-# parts in I; the header H holds ntheta, the filters per leaf, the longest leaf's mask words
-# and a spare slot, then where each float part starts in F (and F's length), then
-# where each int part starts in I (and I's length). _F_* and _I_* number the parts.
+# parts in I; the header H holds ntheta, the filters per leaf and the longest leaf's mask
+# words, then where each float part starts in F (and F's length), then where each int part
+# starts in I (and I's length). _F_* and _I_* number the parts.
 _FLOAT_PARTS = ("directions", "split_val", "filter_points", "A", "bt", "F0", "g0", "lower",
                 "upper", "tol")
 _INT_PARTS = ("split_dim", "left", "right", "leaf_start", "leaf_stop", "items", "leaf_index",
@@ -69,7 +69,7 @@ _INT_PARTS = ("split_dim", "left", "right", "leaf_start", "leaf_stop", "items", 
 (_F_D, _F_SVAL, _F_PTS, _F_A, _F_BT, _F_F0, _F_G0, _F_LOWER, _F_UPPER, _F_TOL) = range(10)
 (_I_SDIM, _I_LEFT, _I_RIGHT, _I_LSTART, _I_LSTOP, _I_ITEMS, _I_LEAF, _I_FDIMS, _I_FWORDS,
  _I_FSTART, _I_MSTART, _I_OFF, _I_CORE) = range(13)
-_H_F = 4  # H[_H_F + part]: start of a float part in F
+_H_F = 3  # H[_H_F + part]: start of a float part in F
 _H_I = _H_F + len(_FLOAT_PARTS) + 1  # H[_H_I + part]: start of an int part in I
 _H_LEN = _H_I + len(_INT_PARTS) + 1
 
