@@ -81,6 +81,8 @@ for _j in range(64):
 del _j
 _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
 _F64 = np.dtype(np.float64)
+#: The filters stop once this few candidates are left (a candidate costs a row or two).
+_FEW = 24
 
 
 def partition_tree(partition, **options) -> _regions.HyperplaneTree:
@@ -297,20 +299,26 @@ def _run(X, F, I, U, H, idx, u, start, stop):  # noqa: E741
             for j in range(n):
                 y += D[d, j] * x[j]
             fi = leaf * nf + slot
-            a, e = filter_start[fi], filter_start[fi + 1]
-            while a < e:  # bisect_right over the breakpoints
-                mid = (a + e) >> 1
-                if y < points[mid]:
-                    e = mid
-                else:
-                    a = mid + 1
-            base = mask_start[fi] + (a - filter_start[fi]) * W
+            # bisect_right over the breakpoints, without branches on y (they would be
+            # mispredicted half the time): the count of breakpoints <= y
+            lo, size = filter_start[fi], filter_start[fi + 1] - filter_start[fi]
+            while size > 0:
+                half = size >> 1
+                go = points[lo + half] <= y
+                lo = lo + half + 1 if go else lo
+                size = size - half - 1 if go else half
+            base = mask_start[fi] + (lo - filter_start[fi]) * W
             some = np.uint64(0)
+            few = 0
             for w in range(W):
-                mask[w] &= U[base + w]
-                some |= mask[w]
-            if some == 0:
-                break
+                m = mask[w] & U[base + w]
+                mask[w] = m
+                some |= m
+                while m and few <= _FEW:
+                    m &= m - np.uint64(1)
+                    few += 1
+            if some == 0 or few <= _FEW:
+                break  # (none left; or so few that checking them costs less than a filter)
         if some == 0:
             continue  # no candidate: no region within tol either
         # A state in the box skips every region's box faces (they hold there: _face_rows).
