@@ -176,7 +176,8 @@ class ExplicitMPC:
             # times that distance.
             p = self.law.partition
             i = self.law.fast.nearest(x)
-            return (p.law_F[i] @ x + p.law_g[i])[:1]
+            if i >= 0:  # (-1: an empty partition)
+                return (p.law_F[i] @ x + p.law_g[i])[:1]
         return -(self.law.problem.lqr.K @ x)
 
     def evaluate(self, x):

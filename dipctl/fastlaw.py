@@ -20,7 +20,8 @@ the dot products (summed in row order here, in BLAS's order by the reference).
    splits along facet normals, then per-leaf interval filters): the leaf's regions whose
    certified intervals contain the state along the leaf's filter directions, as a bit mask
    over the leaf's list: a superset of the regions within tol of the state (~24 of ~270 per
-   leaf on the sliver-bounded constrained partitions).
+   leaf on the sliver-bounded constrained partitions). The filters stop once at most _FEW
+   candidates are left: checking one costs a row or two, a filter more.
 2. *First fit.* The candidates in ascending index order, each row by row until a slack is
    below ``-1e-12``; the first region without one is the answer. Each region's rows are
    stored in the order that rejects nearby states soonest (:func:`_row_order`; on the sliver
@@ -299,8 +300,8 @@ def _run(X, F, I, U, H, idx, u, start, stop):  # noqa: E741
             for j in range(n):
                 y += D[d, j] * x[j]
             fi = leaf * nf + slot
-            # bisect_right over the breakpoints, without branches on y (they would be
-            # mispredicted half the time): the count of breakpoints <= y
+            # bisect_right over the breakpoints (the count of breakpoints <= y), written for
+            # conditional moves rather than a branch on y that is mispredicted half the time
             lo, size = filter_start[fi], filter_start[fi + 1] - filter_start[fi]
             while size > 0:
                 half = size >> 1
