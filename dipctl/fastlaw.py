@@ -357,6 +357,8 @@ def _run(X, F, I, U, H, idx, u, start, stop):  # noqa: E741
         # bt - A x = b - A x + 1e-12. (A box face cannot be a region's smallest slack here: it
         # is at least 0, the smallest is below.)
         if r < 0:
+            # (The mask's bits are walked again rather than gathered into a list once: the
+            # list cost the study's search 13 %, for the rare states that come here.)
             reach = _TIE - tol
             best = -np.inf
             for w in range(W):
