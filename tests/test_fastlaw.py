@@ -243,3 +243,19 @@ def test_nearest_region_anywhere(study_partition, random_parts):
         assert diff[:1000].mean() < 0.01
         with pytest.raises(ValueError):
             law.nearest(np.full(p.ntheta, np.nan))
+
+
+def test_one_law_from_several_threads(random_parts):
+    # No state between calls: threads sharing one FastLaw get the same answers as one thread.
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = random_parts[1]
+    law = FastLaw.from_partition(p)
+    X = states(p, 2000, seed=9)
+    ref = np.array([law.u0(x) for x in X])
+    chunks = np.array_split(np.arange(len(X)), 8)
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda ix: [law.u0(X[i]) for i in ix], chunks))
+        batches = list(pool.map(lambda ix: law.u0_batch(X[ix]), chunks))
+    np.testing.assert_array_equal(np.concatenate(got), ref)
+    np.testing.assert_array_equal(np.concatenate(batches), ref)
