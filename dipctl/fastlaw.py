@@ -455,7 +455,7 @@ class FastLaw:
         pk = self._packed
         self._args = (pk.F, pk.I, pk.U, pk.H)
         # Load the compiled kernels now (from numba's cache: ~0.3 s once per process; compiled
-        # on the first use after an install: ~8 s), not in the first step of a closed loop.
+        # on the first use after an install: ~5 s), not in the first step of a closed loop.
         _run_one(np.zeros(self.ntheta), *self._args)
         _nearest(np.zeros(self.ntheta), pk.F, pk.I, pk.H)
         if self.uses_tree:
