@@ -462,7 +462,7 @@ static int holds(int c, int stop, const real *x)
         const real *a0 = A[q], *a1 = A[q + 1];
         real t0 = {_dot(nth, "a0", "BT[q]", "-")};
         real t1 = {_dot(nth, "a1", "BT[q + 1]", "-")};
-        if (t0 < 0 || t1 < 0)
+        if (!(t0 >= 0 && t1 >= 0)) /* (NaN, from products that overflow: violated) */
             return 0;
     }}
     if (q < stop) {{
@@ -482,8 +482,8 @@ static real smallest_slack(int c, int stop, const real *x)
     for (q = OFFSETS[c]; q < stop; ++q) {{
         const real *a0 = A[q];
         real t0 = {_dot(nth, "a0", "BT[q]", "-")};
-        if (t0 < worst) {{
-            worst = t0;
+        if (!(t0 >= worst)) {{ /* (NaN from an overflow counts as -inf) */
+            worst = t0 == t0 ? t0 : -REAL_MAX;
             if (worst < REACH)
                 break;
         }}

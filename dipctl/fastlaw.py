@@ -339,8 +339,8 @@ def _run(X, F, I, U, H, idx, u, start, stop):  # noqa: E741
                     for j in range(n):
                         t0 -= A[q, j] * x[j]
                         t1 -= A[q + 1, j] * x[j]
-                    if t0 < 0.0 or t1 < 0.0:
-                        inside = False
+                    if not (t0 >= 0.0 and t1 >= 0.0):  # (NaN, from products that
+                        inside = False                    # overflow: violated)
                         break
                     q += 2
                 if inside and q < e:
@@ -372,8 +372,8 @@ def _run(X, F, I, U, H, idx, u, start, stop):  # noqa: E741
                         t0 = bt[q]
                         for j in range(n):
                             t0 -= A[q, j] * x[j]
-                        if t0 < worst:
-                            worst = t0
+                        if not t0 >= worst:  # (NaN from an overflow counts as -inf)
+                            worst = t0 if t0 == t0 else -np.inf
                             if worst < reach:
                                 break
                     if worst > best:
@@ -404,15 +404,16 @@ def _nearest(x, F, I, H):  # noqa: E741
     A = F[f[_F_A] : f[_F_A + 1]].reshape((-1, n))
     bt = F[f[_F_BT] : f[_F_BT + 1]]
     offsets = I[i[_I_OFF] : i[_I_OFF + 1]]
-    best, best_worst = -1, -np.inf
-    for c in range(offsets.shape[0] - 1):
+    k = offsets.shape[0] - 1
+    best, best_worst = (0 if k > 0 else -1), -np.inf  # (all at -inf: the lowest, as argmax)
+    for c in range(k):
         worst = np.inf
         for q in range(offsets[c], offsets[c + 1]):
             t = bt[q]
             for j in range(n):
                 t -= A[q, j] * x[j]
-            if t < worst:
-                worst = t
+            if not t >= worst:  # (NaN from an overflow counts as -inf)
+                worst = t if t == t else -np.inf
                 if worst <= best_worst:
                     break  # (rows in rejection order: most regions stop at the first)
         if worst > best_worst:

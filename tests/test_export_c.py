@@ -46,8 +46,11 @@ def hard_states(p, n=3000, seed=1):
                 faces.append(x)
     bad = np.tile(p.chebyshev_centre[:1], (3, 1))
     bad[0, 0], bad[1, -1], bad[2, 0] = np.nan, np.inf, -np.inf
+    # finite, but the rows' products overflow (inf - inf: NaN slacks, which count as violated)
+    M = np.finfo(float).max
+    huge = M * np.array([np.resize(s, p.ntheta) for s in ([1.0], [1.0, -1.0], [-1.0, 1.0])])
     return np.vstack([states(p, n, seed), facet_points(p), facet_points(p, 0.5 * p.tol),
-                      facet_points(p, 2 * p.tol), np.array(faces), bad])
+                      facet_points(p, 2 * p.tol), np.array(faces), bad, huge])
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +81,7 @@ def assert_matches_python(p, X, idx, u, max_sequential=64):
     law = FastLaw(p, max_sequential=max_sequential)
     ref_idx, ref_u = law.locate_u0_batch(X)
     np.testing.assert_array_equal(idx, ref_idx)
-    with np.errstate(invalid="ignore"):  # (the NaN and infinite states)
+    with np.errstate(invalid="ignore", over="ignore"):  # (the NaN, infinite, huge states)
         ref_loc, ref_z = p.locate(X), p.evaluate(X)
     np.testing.assert_array_equal(idx, ref_loc)
     np.testing.assert_array_equal(np.isnan(u), np.isnan(ref_u))

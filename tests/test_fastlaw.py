@@ -145,6 +145,15 @@ def test_empty_and_outside(random_parts):
         idx, u = law.locate_u0_batch(bad)
         np.testing.assert_array_equal(idx, -1)
         assert np.isnan(u).all()
+        # Finite but so large that the rows' products overflow (inf - inf: NaN slacks).
+        big = np.finfo(float).max * np.array(
+            [np.resize([1.0, -1.0], p.ntheta), np.resize([-1.0, 1.0], p.ntheta),
+             np.resize([1.0, 1.0, -1.0], p.ntheta), np.full(p.ntheta, 0.9)])
+        with np.errstate(all="ignore"):
+            idx, u = law.locate_u0_batch(big)
+            np.testing.assert_array_equal(idx, -1)
+            assert [law.locate(x) for x in big] == [-1] * len(big)
+            assert all(law.nearest(x) >= 0 for x in big)
         assert law.u0_batch(np.zeros((0, p.ntheta))).shape == (0,)
         with pytest.raises(ValueError):
             law.u0_batch(np.zeros((3, p.ntheta + 1)))
@@ -259,3 +268,26 @@ def test_one_law_from_several_threads(random_parts):
         batches = list(pool.map(lambda ix: law.u0_batch(X[ix]), chunks))
     np.testing.assert_array_equal(np.concatenate(got), ref)
     np.testing.assert_array_equal(np.concatenate(batches), ref)
+
+
+def test_overflowing_products_count_as_violated():
+    # A finite state so large that a row's products overflow to inf - inf (a NaN slack) is not
+    # inside the region (a NaN passed a "slack < 0" test): one triangle in the box, and a
+    # state at the largest double in every component. (Found in review.)
+    from dipctl.mpqp import Partition
+
+    hw = np.array([0.5, 0.5])
+    unit = np.array([[0.8, -0.6], [-0.6, 0.8], [-0.5**0.5, -0.5**0.5]])
+    z = np.zeros
+    p = Partition(n_regions=1, nz=1, ntheta=2, lower=-hw, upper=hw, tol=1e-6, A=unit / hw,
+                  b=np.full(3, 0.1), offsets=np.array([0, 3]), law_F=np.ones((1, 1, 2)),
+                  law_g=z((1, 1)), active=z((1, 1), bool), chebyshev_centre=z((1, 2)),
+                  chebyshev_radius=np.full(1, 0.05), bbox=np.array([[-hw, hw]]), stats={},
+                  H=np.eye(1), F=z((1, 2)), G=z((1, 1)), W=z(1), S=z((1, 2)), c=z(1))
+    law = FastLaw.from_partition(p)
+    x = np.full(2, np.finfo(float).max)
+    with np.errstate(all="ignore"):
+        assert law.locate(x) == -1 and np.isnan(law.u0(x))
+        assert law.locate_batch(x[None])[0] == -1
+        assert law.nearest(x) == 0
+    assert law.locate(np.zeros(2)) == 0
