@@ -385,6 +385,10 @@ def _build_doc(sc, res) -> dict:
         # scenario's closed loop (regions kept however thin)
         "coverage": part.stats.get("coverage"),
         "coverage_samples": part.stats.get("coverage_samples"),
+        # with regions.coverage: the target, the share the refinement measured, and whether met
+        "coverage_target": part.stats.get("coverage_target"),
+        "coverage_estimate": part.stats.get("coverage_estimate"),
+        "coverage_met": part.stats.get("coverage_met"),
         "check_failed": part.stats.get("check_failed"),
         "cover_added": part.stats.get("cover_added"),
         "active_sets": [{"active": a, "regions": n} for a, n in _active_set_counts(res)],

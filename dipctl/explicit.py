@@ -26,15 +26,19 @@ def problem_arrays(problem: MPCProblem) -> dict:
             "c": problem.c}
 
 
-def partition_settings(problem: MPCProblem, tol: float, cover: dict | None = None) -> dict:
-    """Everything besides the matrices that changes the partition: box, tolerance, and what
-    defines the closed loop whose states it must hold (``cover``, see :func:`closed_loop_cover`).
+def partition_settings(problem: MPCProblem, tol: float, cover: dict | None = None,
+                       coverage: float | None = None) -> dict:
+    """Everything besides the matrices that changes the partition: box, tolerance, what
+    defines the closed loop whose states it must hold (``cover``, see :func:`closed_loop_cover`)
+    and the coverage target (``regions.coverage``; in the key only when given).
 
     (:func:`dipctl.cache.cache_key` adds the engine version itself.)
     """
     out = {"lower": problem.lower.tolist(), "upper": problem.upper.tolist(), "tol": float(tol)}
     if cover is not None:
         out["cover"] = cover
+    if coverage is not None:
+        out["coverage"] = float(coverage)
     return out
 
 
@@ -151,7 +155,8 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
     reg = scenario.regions
     tol = float(reg.tolerance)
     cover_def = closed_loop_definition(scenario) if cover_closed_loop else None
-    key = cache.cache_key(problem_arrays(problem), partition_settings(problem, tol, cover_def))
+    key = cache.cache_key(problem_arrays(problem), partition_settings(problem, tol, cover_def,
+                                                                   reg.coverage))
     cache_dir = Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()
 
     def build():
@@ -160,7 +165,7 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
                           problem.lower, problem.upper, problem.c, tol=tol,
                           max_regions=max_regions or reg.max_regions,
                           time_limit=time_limit or reg.time_limit, progress=progress,
-                          cover=cover)
+                          cover=cover, coverage=reg.coverage)
         stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
         provenance = {
             "scenario": scenario.name,

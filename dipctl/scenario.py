@@ -896,6 +896,13 @@ class Regions(_Model):
         description="Chebyshev radius (box scaled to [-1, 1]) below which a region is dropped, "
         "1e-12..0.1",
     )
+    coverage: _between(0.0, 1.0, open_low=True) | None = Field(
+        None,
+        description="coverage target: the share of the box's QP-feasible states (a seeded "
+        "uniform sample) the partition must hold, > 0 and <= 1; the build adds the regions of "
+        "sampled states in no region (kept however thin) until it is met, or stops at "
+        "time_limit/max_regions and says what it reached; null: the tolerance alone decides",
+    )
     max_regions: _between(1, 1_000_000, kind=int) = Field(
         100000, description="stop the build beyond this many regions, 1..1000000")
     time_limit: _between(0.0, 1e6, open_low=True) = Field(

@@ -18,6 +18,7 @@ from dipctl.mpqp.normalise import _normalise
 from dipctl.mpqp.partition import AccuracyWarning, Partition
 from dipctl.mpqp.pool import _Pool
 from dipctl.mpqp.prune import _possible_rows, _restrict
+from dipctl.mpqp.refine import _refine
 from dipctl.mpqp.repair import _repair
 from dipctl.mpqp.start import _initial_active_set
 from dipctl.mpqp.walk import _TASK, _explore
@@ -42,6 +43,7 @@ def solve_mpqp(
     workers=None,
     cover=None,
     check_samples=1000,
+    coverage=None,
 ):
     r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
 
@@ -85,6 +87,16 @@ def solve_mpqp(
         active set, kept however thin (down to a Chebyshev radius of 1e-9 in the scaled box;
         lower-dimensional regions cannot be kept). ``stats["cover_added"]`` counts them,
         ``stats["cover_missed"]`` the points still in no region.
+    coverage : float, optional
+        A coverage target in (0, 1]: after the walk, seeded uniform parameters of the box
+        measure the share of the feasible ones that the partition holds, and each feasible
+        one in no region gets the region of its optimal active set, kept however thin (as for
+        ``cover``), until the measured share meets the target, or the time or region limit
+        stops the refinement (then an :class:`AccuracyWarning` says what it reached; no
+        error). ``stats["coverage_estimate"]`` is the share measured (on
+        ``stats["coverage_estimate_samples"]`` feasible parameters, each measured before any
+        region was seeded from it), ``stats["coverage_met"]`` whether it meets the target,
+        ``stats["refine_added"]`` the regions added (see :mod:`dipctl.mpqp.refine`).
 
     Returns
     -------
@@ -117,6 +129,7 @@ def solve_mpqp(
             _default_workers() if workers is None else workers,
             cover,
             check_samples,
+            coverage,
         )
 
 
@@ -208,10 +221,12 @@ def _check(H, F, G, W, S, lower, upper, c):
 
 def _solve(
     H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
-    workers, cover=None, check_samples=1000,
+    workers, cover=None, check_samples=1000, coverage=None,
 ):
     t0 = time.perf_counter()
     H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
+    if coverage is not None and not 0.0 < coverage <= 1.0:
+        raise ValueError(f"coverage must be in (0, 1], got {coverage!r}")
     n = lower.shape[0]
     counter = _Counter()
     nrm = _normalise(H, F, G, W, S, c, lower, upper)
@@ -252,6 +267,9 @@ def _solve(
             with _Pool(workers) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
                 _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
+                if coverage is not None:
+                    stats_extra.update(_refine(nrm, counter, limits, t0, state, fin, pool,
+                                               float(coverage), seed))
                 if cover is not None and len(cover):
                     _cover(nrm, counter, state, fin, cover)
                 workers_used = pool.used
@@ -303,6 +321,17 @@ def _solve(
             f"dropped, {stats['unresolved']} sampled parameters unresolved; cond(H) = "
             f"{np.linalg.cond(H):.1e}): lower tol, or rescale the problem if it is badly "
             "conditioned; parameters in no region need another solver."), stacklevel=3)
+    if coverage is not None and not stats.get("coverage_met"):
+        import warnings
+
+        est = stats.get("coverage_estimate")
+        reached = "no feasible parameter was sampled" if est is None else (
+            f"reached {100 * est:.3f} % of {stats['coverage_estimate_samples']} sampled "
+            f"feasible parameters with {part['n_regions']} regions")
+        warnings.warn(AccuracyWarning(
+            f"solve_mpqp: the coverage target {100 * coverage:g} % was not met: {reached} "
+            f"(stopped: {stats.get('refine_stopped', 'no exploration')}); raise the time "
+            "limit or max_regions, or lower the target."), stacklevel=3)
     if progress is not None:
         progress(part["n_regions"], 0, stats["build_seconds"])
     return Partition(**{**part, "stats": stats})

@@ -1,0 +1,144 @@
+"""The coverage refinement (``solve_mpqp(coverage=...)``): seeded batches of uniform parameters
+measure the partition's coverage of the feasible ones, and each sampled feasible parameter that
+no region holds seeds the region of its optimal active set, kept however thin, until the
+measured coverage meets the target (or the time or region limit stops it).
+
+Why from samples: after the walk at ``tol`` the states in no region lie in genuine slivers
+(thinner than ``tol``; ~100,000 of them on the full both-constraints problem, most far thinner
+than the few that hold the missing states). Lowering ``tol`` pays for all of them; a uniform
+sample finds the slivers in proportion to the feasible states they hold, so each region it
+adds is one that the coverage needed, and the kept regions of the walk are untouched.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+
+import numpy as np
+
+from dipctl.mpqp.candidate import _KEPT
+from dipctl.mpqp.cover import _COVER_MIN_RADIUS
+from dipctl.mpqp.walk import _step_active_set, _task
+
+#: Uniform parameters per batch (each costs one QP, ~20-50 µs; a batch is measured, then seeds).
+_BATCH = 8192
+#: The coverage estimate rests on at least this many sampled feasible parameters that were
+#: measured before any region was seeded from them (or 3 / (1 - target), whichever is larger,
+#: capped at _WINDOW_MAX): 3 misses in 30,000 for a target of 99.99 %.
+_WINDOW_MIN = 2000
+_WINDOW_MAX = 200_000
+
+
+def _window(target):
+    """Feasible samples the estimate needs for ``target`` (see _WINDOW_MIN)."""
+    if target >= 1.0:
+        return _WINDOW_MAX
+    return int(min(_WINDOW_MAX, max(_WINDOW_MIN, math.ceil(3.0 / (1.0 - target)))))
+
+
+def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
+    """Seed regions from uncovered sampled parameters until the coverage ``target`` is met.
+
+    Each batch of ``_BATCH`` uniform parameters of the scaled box (seeded by ``seed``; a stream
+    of its own, independent of the repair samples and of :func:`~dipctl.mpqp.check.check_partition`)
+    gets one QP per parameter (in ``pool``'s workers): infeasible ones do not count; a feasible
+    one is covered when the region of its optimal active set (or, failing that, any region)
+    holds it. The batch's misses, counted before anything is added, are its measurement; then
+    each distinct active set among them is evaluated with the thinness threshold of the cover
+    pass (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept. The estimate is the share
+    covered over the most recent batches holding at least :func:`_window` feasible
+    parameters: conservative, since the earlier of them were measured before later regions were
+    added. It stops when the estimate meets ``target``, when a whole window's misses could not be
+    given a region (lower-dimensional slivers, or rounding on a shared facet), or at the
+    ``limits`` (time, regions; it stops there and says so, it does not raise).
+
+    Returns a dict for the stats: ``coverage_target``, ``coverage_estimate``,
+    ``coverage_estimate_samples`` (feasible parameters behind it), ``coverage_met``,
+    ``refine_added`` (regions added), ``refine_samples`` (parameters drawn),
+    ``refine_stopped`` ("met", "stalled", "time_limit" or "max_regions").
+    """
+    from dipctl.regions import LOCATE_EPS
+
+    max_regions, time_limit, _progress = limits
+    n = nrm.E.shape[1]
+    rng = np.random.default_rng([int(seed), 14])
+    need = _window(target)
+    visited = state["visited"]
+    region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
+    history = []  # (feasible, misses, added) per batch, in order
+    added = drawn = 0
+    stopped = None
+    seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
+    while stopped is None:
+        th = rng.uniform(-1.0, 1.0, size=(_BATCH, n))
+        drawn += _BATCH
+        if len(nrm.t):
+            th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]  # parameter-only rows fail: infeasible
+        masks = []
+        for mask, lps, qps in pool.map(_step_active_set, th):
+            counter.lps += lps
+            counter.qps += qps
+            masks.append(mask)
+        feasible = misses = 0
+        missed = {}  # mask -> the first sample it was the active set of
+        bb = np.asarray(fin.bbox).reshape(-1, 2, n)
+        for x, mask in zip(th, masks, strict=True):
+            if mask is None:
+                continue
+            feasible += 1
+            if not _held(fin, bb, region_of.get(mask), x, LOCATE_EPS):
+                misses += 1
+                missed.setdefault(mask, x)
+        batch_added = 0
+        todo = [(mk, x) for mk, x in missed.items() if visited.get(mk) != _KEPT]
+        for mask, _status, region, lps, qps in pool.map(seeded, todo):
+            counter.lps += lps
+            counter.qps += qps
+            state["candidates"] += 1
+            if region is None:
+                continue
+            act_r, Rm, rm, cc, rad, bbox, law, _facets = region
+            fin.add(Rm, rm, act_r, bbox, cc, rad, law)
+            region_of[mask] = len(fin.acts) - 1
+            visited[mask] = _KEPT
+            batch_added += 1
+        added += batch_added
+        history.append((feasible, misses, batch_added))
+        win_f = win_m = win_a = 0
+        for f, m_, a in reversed(history):
+            win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
+            if win_f >= need:
+                break
+        now = time.perf_counter()
+        if win_f >= need and win_m <= (1.0 - target) * win_f:
+            stopped = "met"
+        elif win_f >= need and win_m and not win_a:
+            stopped = "stalled"
+        elif time_limit is not None and now - t0 > time_limit:
+            stopped = "time_limit"
+        elif max_regions is not None and len(fin.r) > max_regions:
+            stopped = "max_regions"
+    estimate = 1.0 - win_m / win_f if win_f else None
+    state["refine_added"] = added
+    return {
+        "coverage_target": float(target),
+        "coverage_estimate": estimate,
+        "coverage_estimate_samples": int(win_f),
+        "coverage_met": stopped == "met",
+        "refine_added": int(added),
+        "refine_samples": int(drawn),
+        "refine_stopped": stopped,
+    }
+
+
+def _held(fin, bb, k, x, eps):
+    """Whether region ``k`` of ``fin`` holds the scaled parameter ``x``, or failing that (or for
+    ``k`` None) any region whose bounding box (``bb``, shape (regions, 2, n)) holds it."""
+    if k is not None and np.all(fin.R[k] @ x <= fin.r[k] + eps):
+        return True
+    for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
+        if j != k and np.all(fin.R[j] @ x <= fin.r[j] + eps):
+            return True
+    return False

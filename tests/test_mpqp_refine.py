@@ -1,0 +1,90 @@
+"""Tests of the coverage refinement (``solve_mpqp(coverage=...)``, dipctl.mpqp.refine) and of
+the scenario's ``regions.coverage``.
+
+The problem is solvable by hand: min ½z² s.t. z ≥ θ, z ≥ 2θ - w over θ in [-1, 1], so
+z*(θ) = max(0, θ, 2θ - w): three regions, [-1, 0] (nothing active), [0, w] (the first row) and
+[w, 1] (the second). With w = 1e-3 the middle one has a Chebyshev radius of 5e-4, below the
+tolerance 1e-3, so the walk drops it; the refinement must find it from the samples.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from dipctl.mpqp import AccuracyWarning, solve_mpqp
+from dipctl.scenario import parse_scenario
+
+W_SLIVER = 1e-3
+
+
+def _problem(w=W_SLIVER):
+    H = np.array([[1.0]])
+    F = np.zeros((1, 1))
+    G = np.array([[-1.0], [-1.0]])
+    W = np.array([0.0, w])
+    S = np.array([[-1.0], [-2.0]])
+    return H, F, G, W, S, np.array([-1.0]), np.array([1.0])
+
+
+def _z(part, th):
+    return part.evaluate(np.array([[th]]))[0, 0]
+
+
+def test_walk_drops_the_sliver_and_the_target_brings_it_back():
+    H, F, G, W, S, lo, hi = _problem()
+    plain = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1)
+    assert plain.n_regions == 2
+    assert np.isnan(_z(plain, 0.5 * W_SLIVER))  # in the dropped sliver
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.9999)
+    assert part.n_regions == 3
+    assert part.stats["coverage_met"] is True
+    assert part.stats["refine_added"] == 1
+    assert part.stats["coverage_estimate"] >= 0.9999
+    # The sliver's law is the hand solution z = θ, and the two wide regions are unchanged.
+    for th, z in ((0.25 * W_SLIVER, 0.25 * W_SLIVER), (0.75 * W_SLIVER, 0.75 * W_SLIVER),
+                  (-0.5, 0.0), (0.5, 1.0 - W_SLIVER)):
+        assert _z(part, th) == pytest.approx(z, abs=1e-12)
+    old = {r.tobytes() for r in plain.active}
+    assert old <= {r.tobytes() for r in part.active}
+
+
+def test_target_met_by_the_walk_adds_nothing():
+    # A sliver of w = 1e-5 holds 5e-6 of the box: a target of 99.9 % is met without it.
+    H, F, G, W, S, lo, hi = _problem(1e-5)
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    assert part.stats["coverage_met"] is True
+    assert part.n_regions == 2
+
+
+def test_time_limit_stops_the_refinement_with_a_warning():
+    # A target of 100 % needs 200,000 sampled feasible states without a miss: far more than
+    # the time limit allows, so the build stops there, keeps what it found and says so.
+    H, F, G, W, S, lo, hi = _problem()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=1.0,
+                          time_limit=0.5)
+    assert part.stats["coverage_met"] is False
+    assert part.stats["refine_stopped"] == "time_limit"
+    assert part.n_regions == 3  # the sliver was found in the first batch
+    msgs = [str(w.message) for w in caught if issubclass(w.category, AccuracyWarning)]
+    assert any("coverage target 100 % was not met" in m for m in msgs)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 1.5])
+def test_coverage_out_of_range_is_refused(bad):
+    H, F, G, W, S, lo, hi = _problem()
+    with pytest.raises(ValueError, match="coverage"):
+        solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=bad)
+
+
+def test_scenario_regions_coverage():
+    assert parse_scenario("name: a\nregions: {coverage: 0.9999}\n").regions.coverage == 0.9999
+    assert parse_scenario("name: a\n").regions.coverage is None
+    assert parse_scenario("name: a\nregions: {coverage: 1}\n").regions.coverage == 1
+    for bad in ("0", "1.5", "-0.5"):
+        with pytest.raises(ValueError, match="coverage"):
+            parse_scenario(f"name: a\nregions: {{coverage: {bad}}}\n")
