@@ -10,6 +10,10 @@ Usage::
     python benchmarks/engine.py            # the study (Nu = 3, 5, 8), cart bound on 5..80 steps
     python benchmarks/engine.py --big      # also the cart bound on steps 1..149 (304 rows)
     python benchmarks/engine.py --only 20 --verify 5000
+    # shipped scenarios, this engine with a coverage target against another checkout's (the
+    # "before" column), both run at once so that they see the same load:
+    python benchmarks/engine.py --scenario both-constraints-case1 --scenario cart-push \
+        --coverage 0.9999 --before /work/main --check 40000
 
 The problems are ``dipctl.mpc_problem`` of scenarios made with ``parse_scenario`` (the study's
 formulation: N = 150, hold tail, |u| <= 12, Bryson weights, the study's plant), so the benchmark
@@ -21,8 +25,13 @@ BLAS is limited to one thread inside the engine.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import daqp
 import numpy as np
@@ -87,14 +96,100 @@ def verify(part, n, seed=0):
     return worst, missed, extra
 
 
+def _child(root, scenario, kwargs, check):
+    """One build of a shipped scenario with the engine on ``sys.path`` (this checkout or the
+    ``--before`` one): one JSON line (regions, LPs, seconds, CPU, peak memory, cache file size,
+    coverage of a fixed sample of ``check`` box states, seed 777, and the refinement's trace)."""
+    import resource
+
+    from dipctl import cache
+    from dipctl.explicit import problem_arrays
+    from dipctl.mpqp.check import check_partition
+    from dipctl.scenario import load_scenario
+
+    sc = load_scenario(Path(root) / "scenarios" / f"{scenario}.yaml")
+    p = dipctl.mpc_problem(sc)
+    kwargs = {"tol": float(sc.regions.tolerance), **kwargs}
+    t0 = time.perf_counter()
+    part = solve_mpqp(p.H, p.F, p.G, p.W, p.S, p.lower, p.upper, p.c, **kwargs)
+    seconds = time.perf_counter() - t0
+    cpu = sum(resource.getrusage(w).ru_utime + resource.getrusage(w).ru_stime
+              for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "p.h5"
+        # (the file as the cache writes it, less the provenance's few hundred bytes)
+        arrays = {k: v for k, v in part.to_arrays().items() if not k.startswith("stats.")}
+        cache._write(path, "bench", arrays, problem_arrays(p), {})
+        size = path.stat().st_size
+    ck = check_partition(part, check, seed=777) if check else {}
+    print(json.dumps({
+        "regions": part.n_regions, "lps": part.stats["lps"], "seconds": seconds, "cpu": cpu,
+        "peak_mb": peak, "file_mb": size / 2**20, "coverage": ck.get("coverage"),
+        "check_failed": ck.get("check_failed"),
+        "estimate": part.stats.get("coverage_estimate"),
+        "trace": part.stats.get("refine_trace", []),
+    }), flush=True)
+
+
+def _scenarios(args):
+    """The shipped scenarios: the ``--before`` checkout's engine and this one (without and with
+    ``--coverage``), all started at once (the machine's load is shared, so the ratios hold)."""
+    here = Path(__file__).resolve().parents[1]
+    runs = []
+    for sc in args.scenario:
+        variants = []
+        if args.before:
+            variants.append(("before", Path(args.before), {}))
+        variants.append(("this engine", here, {}))
+        variants += [(f"coverage {c:g}", here, {"coverage": c, "time_limit": args.time_limit})
+                     for c in args.coverage]
+        for label, root, kw in variants:
+            env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+            cmd = [sys.executable, __file__, "--child", str(root), sc, json.dumps(kw),
+                   str(args.check)]
+            runs.append((sc, label, subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
+                                                     text=True)))
+    print(f"{'scenario':<24}{'engine':<18}{'regions':>8}{'LPs':>10}{'build s':>9}{'CPU s':>8}"
+          f"{'ratio':>7}{'coverage':>10}{'peak MB':>9}{'file MB':>9}")
+    base = {}
+    for sc, label, proc in runs:
+        out, _ = proc.communicate()
+        r = json.loads(out.strip().splitlines()[-1])
+        base.setdefault(sc, r["seconds"])
+        cov = "—" if r["coverage"] is None else f"{100 * r['coverage']:.3f}%"
+        print(f"{sc:<24}{label:<18}{r['regions']:>8}{r['lps']:>10}{r['seconds']:>9.1f}"
+              f"{r['cpu']:>8.1f}{r['seconds'] / base[sc]:>7.2f}{cov:>10}{r['peak_mb']:>9.0f}"
+              f"{r['file_mb']:>9.1f}", flush=True)
+        for t, est, nf, nr in r["trace"][:: max(1, len(r["trace"]) // 12)] + r["trace"][-1:]:
+            if est is not None:
+                print(f"{'':<42}  refinement at {t:7.1f} s: {100 * est:.3f} % of {nf} "
+                      f"sampled feasible states, {nr} regions")
+    return 0
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--child":
+        _child(argv[1], argv[2], json.loads(argv[3]), int(argv[4]))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--big", action="store_true", help="include the 304-row problem")
     ap.add_argument("--only", type=int, default=None, help="only the cart bound on K steps")
     ap.add_argument("--verify", type=int, default=0, help="random states to verify (0: none)")
     ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--time-limit", type=float, default=1800.0)
+    ap.add_argument("--scenario", action="append", default=[],
+                    help="a shipped scenario, built at its own tolerance (repeatable)")
+    ap.add_argument("--coverage", type=float, action="append", default=[],
+                    help="with --scenario: also build with this coverage target (repeatable)")
+    ap.add_argument("--before", default=None,
+                    help="with --scenario: another checkout whose engine gives the first column")
+    ap.add_argument("--check", type=int, default=40000,
+                    help="with --scenario: box states of the fixed coverage sample (seed 777)")
     args = ap.parse_args(argv)
+    if args.scenario:
+        return _scenarios(args)
     cases = []
     if args.only is None:
         cases += [(f"study Nu={nu}", nu, 0) for nu in (3, 5, 8)]

@@ -57,7 +57,8 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     Returns a dict for the stats: ``coverage_target``, ``coverage_estimate``,
     ``coverage_estimate_samples`` (feasible parameters behind it), ``coverage_met``,
     ``refine_added`` (regions added), ``refine_samples`` (parameters drawn),
-    ``refine_stopped`` ("met", "stalled", "time_limit" or "max_regions").
+    ``refine_stopped`` ("met", "stalled", "time_limit" or "max_regions"), ``refine_trace``
+    (per batch: seconds since the build began, the estimate then, its feasible samples, regions).
     """
     from dipctl.regions import LOCATE_EPS
 
@@ -69,6 +70,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
     history = []  # (feasible, misses, added) per batch, in order
     added = drawn = 0
+    trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
     seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
     while stopped is None:
@@ -112,6 +114,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
             if win_f >= need:
                 break
         now = time.perf_counter()
+        trace.append((now - t0, 1.0 - win_m / win_f if win_f else None, int(win_f), len(fin.r)))
         if win_f >= need and win_m <= (1.0 - target) * win_f:
             stopped = "met"
         elif win_f >= need and win_m and not win_a:
@@ -130,6 +133,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         "refine_added": int(added),
         "refine_samples": int(drawn),
         "refine_stopped": stopped,
+        "refine_trace": trace,
     }
 
 
