@@ -54,6 +54,11 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    on their number.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
    contains, and restart the walk from any active set not seen yet (``stats["repairs"]``).
+   **Coverage target** (``coverage``, optional): seeded batches of uniform parameters measure
+   the share of the feasible ones that the regions hold (one QP each), and each feasible one in
+   no region gets the region of its optimal active set, kept however thin (as for ``cover``),
+   until the share measured before seeding meets the target or a limit stops it
+   (:mod:`dipctl.mpqp.refine`). The walk's regions are untouched: it only adds slivers.
 6. **Clean-up** of each kept region: rows that hold on the whole box are dropped without an LP;
    rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
    through it); the bounding box (at most 2·nθ LPs: none for a box face a ray hit first) is
@@ -95,7 +100,8 @@ One per stage (``dipctl/mpqp/``); the numbers are the steps above.
 - ``candidate.py``: 4, one candidate decided (kept, thin, empty, ...) and its neighbours.
 - ``walk.py``: 4, the adjacency walk and the tasks the workers run (``_TASK``).
 - ``pool.py``: the forked worker processes.
-- ``repair.py``: 5, the repair check; ``cover.py``: the ``cover`` points.
+- ``repair.py``: 5, the repair check; ``cover.py``: the ``cover`` points; ``refine.py``: the
+  coverage target.
 - ``cleanup.py``: 6, redundant rows, facet certificates and exits, the bounding box.
 - ``law.py``: 6, the affine law z(θ) of an active set.
 - ``finalise.py``: the kept regions assembled into a :class:`Partition`'s arrays.
