@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import json
+import re
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +19,7 @@ import numpy as np
 from dipctl import cache
 from dipctl.design import MPCProblem, mpc_problem, soft_problem, soft_scenario
 from dipctl.fastlaw import FastLaw
-from dipctl.mpqp import Partition, solve_mpqp
+from dipctl.mpqp import BuildLimitError, Partition, solve_mpqp
 
 
 def problem_arrays(problem: MPCProblem) -> dict:
@@ -86,11 +88,31 @@ def box_warnings(scenario) -> list[str]:
 COVER_MAX_STEPS = 20_000
 
 
-def closed_loop_cover(scenario):
+@dataclass
+class _Deadline:
+    """A controller that raises :class:`BuildLimitError` once ``check()`` says the build's
+    time is up, and otherwise answers as ``ctrl`` does (the cover's closed-loop run is part of
+    the build: a time limit must stop it too)."""
+
+    ctrl: object
+    check: object
+
+    def reset(self):
+        self.ctrl.reset()
+
+    def evaluate(self, x, **context):
+        self.check()
+        return self.ctrl.evaluate(x, **context)
+
+
+def closed_loop_cover(scenario, check=None):
     """The states of the scenario's closed loop under the online MPC, (n, 6): the partition
     keeps a region for each one in its box however thin (:func:`dipctl.mpqp.solve_mpqp`'s
     ``cover``), so that the explicit MPC's own closed loop never needs its fallback. With the
-    exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states."""
+    exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states.
+
+    ``check()``, if given, is called before each step (it raises at the build's time limit).
+    """
     from dipctl.closed_loop import run
     from dipctl.controllers import online_mpc
 
@@ -100,7 +122,8 @@ def closed_loop_cover(scenario):
     if scenario.simulation.duration > limit:
         scenario = scenario.model_copy(update={"simulation": scenario.simulation.model_copy(
             update={"duration": limit})})
-    return run(scenario, online_mpc(scenario)).x[:-1]
+    ctrl = online_mpc(scenario)
+    return run(scenario, ctrl if check is None else _Deadline(ctrl, check)).x[:-1]
 
 
 @dataclass(frozen=True)
@@ -155,12 +178,28 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
     cache_dir = Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()
 
     def build():
-        cover = closed_loop_cover(scenario) if cover_closed_loop else None
-        part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
-                          problem.lower, problem.upper, problem.c, tol=tol,
-                          max_regions=max_regions or reg.max_regions,
-                          time_limit=time_limit or reg.time_limit, progress=progress,
-                          cover=cover)
+        # The time limit holds for the whole build: the closed-loop run for the cover included.
+        limit = float(time_limit or reg.time_limit)
+        start = time.perf_counter()
+
+        def check():
+            if time.perf_counter() - start > limit:
+                raise BuildLimitError(f"mpQP build stopped at the time limit of {limit:g} s "
+                                      "in the closed-loop run for the cover (no region yet)")
+
+        cover = closed_loop_cover(scenario, check) if cover_closed_loop else None
+        spent = time.perf_counter() - start
+        try:
+            part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
+                              problem.lower, problem.upper, problem.c, tol=tol,
+                              max_regions=max_regions or reg.max_regions,
+                              time_limit=limit - spent, progress=progress, cover=cover)
+        except BuildLimitError as exc:
+            if not spent or "time limit" not in str(exc):
+                raise
+            said = re.sub(r"time limit of \S+ s", f"time limit of {limit:g} s", str(exc), count=1)
+            raise BuildLimitError(f"{said} (the closed-loop run for the cover took "
+                                  f"{spent:.1f} s of it)") from None
         stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
         provenance = {
             "scenario": scenario.name,

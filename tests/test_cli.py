@@ -430,11 +430,16 @@ def test_interrupt_with_json_leaves_one_document_and_no_worker_tracebacks(tmp_pa
     if proc.poll() is not None:
         pytest.skip("the build finished before its workers started")
     time.sleep(0.5)  # the workers are busy
+    sent = time.monotonic()
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=60)
+    assert time.monotonic() - sent < 2.0
     assert proc.returncode == 1, err
     assert strict_json(out)["error"] == {"code": 1, "message": "interrupted"}
     assert "Traceback" not in err and "ForkPoolWorker" not in err, err
+    # No partial entry: nothing but (at most) the lock file of the interrupted build.
+    left = [p.name for p in (tmp_path / "cache").rglob("*") if p.is_file()]
+    assert all(name.endswith(".lock") for name in left), left
 
 
 def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):

@@ -316,3 +316,43 @@ def test_random_bytes_of_a_cache_file_are_caught_or_harmless(good_file, tmp_path
             cache_check.load_partition(path)
         except CacheCorrupt as exc:
             assert "\n" not in str(exc)
+
+
+# ----------------------------------------------------------------------------------------------
+# Time limits that hold
+# ----------------------------------------------------------------------------------------------
+
+# A 480-row problem (20 moves, the cart bounded on all 220 steps): its walk tasks take ~60 ms
+# each, so a chunk of them in a worker lasts seconds; the limit must not wait for it.
+_LONG_TASKS = {"mpc.horizon": 220, "mpc.control_horizon": 20, "mpc.cart_bounds": [-0.5, 0.5],
+               "regions.tolerance": 1.0e-3}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_time_limit_holds_within_half_a_second_in_the_walk(workers):
+    import time
+
+    from dipctl.mpqp import BuildLimitError, solve_mpqp
+
+    p = mpc_problem(parse_scenario(scenario_text(_LONG_TASKS, base="both-constraints-case1")))
+    for limit in (0.5, 2.5):
+        start = time.perf_counter()
+        with pytest.raises(BuildLimitError, match=f"time limit of {limit:g} s"):
+            solve_mpqp(p.H, p.F, p.G, p.W, p.S, p.lower, p.upper, p.c, tol=1e-3,
+                       time_limit=limit, workers=workers)
+        assert time.perf_counter() - start < limit + 0.5
+
+
+def test_time_limit_of_a_scenario_build_counts_its_closed_loop_run(tmp_path):
+    """The closed-loop run that the cover needs is part of the build's time."""
+    import time
+
+    from dipctl.mpqp import BuildLimitError
+
+    sc = parse_scenario(scenario_text(_LONG_TASKS, base="both-constraints-case1"))
+    for limit in (0.2, 3.0):  # in the closed-loop run; in the walk after it
+        start = time.perf_counter()
+        with pytest.raises(BuildLimitError, match=f"time limit of {limit:g} s .*closed-loop run"):
+            build_partition(sc, tmp_path, time_limit=limit)
+        assert time.perf_counter() - start < limit + 1.0
+        assert not [p for p in tmp_path.rglob("*.h5")]

@@ -13,17 +13,20 @@ from dipctl.mpqp.walk import _task
 _COVER_MIN_RADIUS = 1e-9
 
 
-def _cover(nrm, counter, state, fin, points):
+def _cover(nrm, counter, state, fin, points, check=None):
     """Give every parameter of ``points`` (original units, (k, n)) that no region holds the
     region of its optimal active set, however thin (a closed loop may run along a sliver the
     tolerance dropped: cart-push's did for 12 steps). Points outside the box, or where the QP
-    is infeasible, are left alone: the caller's fallback answers there."""
+    is infeasible, are left alone: the caller's fallback answers there. ``check()``, if given,
+    is called before each point's QP (it raises at the build's time limit)."""
     from dipctl.regions import LOCATE_EPS
 
     pts = (np.asarray(points, float).reshape(-1, nrm.centre.size) - nrm.centre) / nrm.halfwidth
     pts = pts[np.all(np.abs(pts) <= 1.0, axis=1)]
     added = []  # (R, r) of the regions added here: later points are checked against them too
     for k in fin.uncovered(pts, LOCATE_EPS):
+        if check is not None:
+            check()
         th = pts[k]
         if any(np.all(R @ th <= r + LOCATE_EPS) for R, r in added):
             continue

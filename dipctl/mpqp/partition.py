@@ -17,6 +17,19 @@ class BuildLimitError(RuntimeError):
     """The region build exceeded ``max_regions`` or ``time_limit``."""
 
 
+def _time_check(t0, time_limit, where):
+    """A callable raising :class:`BuildLimitError` once ``time.perf_counter() - t0`` exceeds
+    ``time_limit`` (s; None: never), for the loops outside the walk (``where`` says which)."""
+    import time
+
+    def check():
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            raise BuildLimitError(f"mpQP build stopped at the time limit of {time_limit:g} s "
+                                  f"{where}")
+
+    return check
+
+
 class AccuracyWarning(UserWarning):
     """The partition failed its own check (:func:`~dipctl.mpqp.check.check_partition`) at some
     parameters: its law is not a certified optimum there. The message names the conditioning and

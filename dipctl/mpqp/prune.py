@@ -26,7 +26,7 @@ def _joint_rows(nrm):
     return A, np.concatenate([nrm.d, nrm.t, np.ones(2 * n)])
 
 
-def _possible_rows(nrm, counter):
+def _possible_rows(nrm, counter, check=None):
     """Which constraints can be active anywhere in the box: one LP in (θ̃, v) per row.
 
     The LP is the least uniform relaxation of ``M v - E θ̃ ≤ d`` (with row i also ≥, i.e.
@@ -34,6 +34,9 @@ def _possible_rows(nrm, counter):
     that is at most ``_TOUCH``. A row that can never be active is slack at every feasible
     (θ̃, v) of the box (the feasible set is convex and row i is never tight on it), so it is
     redundant for every parameter and is removed before the exploration.
+
+    ``check()``, if given, is called before each LP (the build's time limit raises from it: a
+    thousand-row problem spends seconds here).
 
     Returns a bool array, shape (m,), or None when no (θ̃, v) in the box is feasible at all (then
     the argument above does not hold, and the partition is empty).
@@ -46,6 +49,8 @@ def _possible_rows(nrm, counter):
         return None
     out = np.zeros(m, dtype=bool)
     for i in range(m):
+        if check is not None:
+            check()
         band = np.hstack([-A[i : i + 1], rown[i : i + 1, None]])
         rho = _max_last(np.vstack([base, band]), np.concatenate([b, [-b[i]]]), counter)[-1]
         out[i] = rho >= -_TOUCH  # relaxed: never drops a row that can be active

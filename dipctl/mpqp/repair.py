@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dipctl.mpqp.partition import _time_check
 from dipctl.mpqp.start import _initial_active_set
 from dipctl.mpqp.walk import _explore
 
@@ -15,10 +16,12 @@ def _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, see
     n = nrm.E.shape[1]
     rng = np.random.default_rng(seed)
     samples = rng.uniform(-1.0, 1.0, size=(repair_samples, n))
+    check = _time_check(t0, limits[1], "while re-checking sampled parameters after the walk")
     for _ in range(10 if repair_samples else 0):
         miss = fin.uncovered(samples, tol)
         new_seeds = []
         for k in miss:
+            check()
             if len(nrm.t) and np.any(nrm.T @ samples[k] > nrm.t):
                 continue  # violates a parameter-only constraint: infeasible
             act, _ = _initial_active_set(nrm, counter, samples[k])

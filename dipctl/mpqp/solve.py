@@ -15,7 +15,7 @@ from dipctl.mpqp.cover import _cover
 from dipctl.mpqp.finalise import _Finalised
 from dipctl.mpqp.lp import _Counter
 from dipctl.mpqp.normalise import _normalise
-from dipctl.mpqp.partition import AccuracyWarning, Partition
+from dipctl.mpqp.partition import AccuracyWarning, Partition, _time_check
 from dipctl.mpqp.pool import _Pool
 from dipctl.mpqp.prune import _possible_rows, _restrict
 from dipctl.mpqp.repair import _repair
@@ -235,7 +235,8 @@ def _solve(
     seeds = []
     if not nrm.infeasible:
         t_rows = time.perf_counter()
-        keep = _possible_rows(nrm, counter)
+        keep = _possible_rows(nrm, counter, _time_check(
+            t0, time_limit, "while finding the rows that can be active (no region found yet)"))
         stats_extra["rows_seconds"] = time.perf_counter() - t_rows
         if keep is not None:
             nrm = _restrict(nrm, keep)
@@ -253,7 +254,8 @@ def _solve(
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
                 _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
                 if cover is not None and len(cover):
-                    _cover(nrm, counter, state, fin, cover)
+                    _cover(nrm, counter, state, fin, cover, _time_check(
+                        t0, time_limit, "while covering the closed loop's states"))
                 workers_used = pool.used
         finally:
             _TASK.clear()

@@ -100,7 +100,8 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
 
     while frontier:
         nxt = {}  # candidate -> a point of its closure (the first one found)
-        for mask, status, region, lps, qps in pool.map(_task, frontier):
+        for mask, status, region, lps, qps in pool.map(_task, frontier,
+                                                        lambda nxt=nxt: check_limits(len(nxt))):
             counter.lps += lps
             counter.qps += qps
             state["candidates"] += 1
@@ -133,7 +134,8 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
             state["steps"] += 1
             points.extend(np.clip(pt + delta * dr, -1.0, 1.0) for delta in steps)
         deferred = waiting
-        for th, (mask, lps, qps) in zip(points, pool.map(_step_active_set, points), strict=True):
+        stepped = pool.map(_step_active_set, points, lambda nxt=nxt: check_limits(len(nxt)))
+        for th, (mask, lps, qps) in zip(points, stepped, strict=True):
             counter.lps += lps
             counter.qps += qps
             if mask is not None and mask not in visited:
