@@ -35,6 +35,8 @@ __all__ = [
     "linearize",
     "discretize",
     "rk4_step",
+    "ExternalLoad",
+    "integrate_sample",
 ]
 
 STATE_NAMES = ("cart", "theta1", "theta2", "cart_velocity", "theta1_rate", "theta2_rate")
@@ -207,7 +209,8 @@ def _force_column(u: np.ndarray | float, batch_shape: tuple[int, ...]) -> np.nda
     return np.broadcast_to(u, batch_shape)
 
 
-def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters) -> np.ndarray:
+def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters,
+             torque: tuple[float, float] | None = None) -> np.ndarray:
     """Right-hand side ``xdot = f(x, u)`` of the nonlinear model.
 
     Parameters
@@ -217,11 +220,14 @@ def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters) -> np.nda
     u : float or array_like, shape (1,), (n,) or (n, 1)
         Horizontal force on the cart in N, one per state (a scalar is applied to all).
     p : PlantParameters
+    torque : (float, float), optional
+        External couples on the lower and upper link in N m, ``(tau1, tau2)``: the generalised
+        forces on ``theta1`` and ``theta2`` (see :class:`ExternalLoad`). ``None``: none.
 
     Returns
     -------
     ndarray, same shape as ``x``
-        ``[qdot, qddot]`` with ``qddot = D1^-1 (H u - D2 qdot - D3)``.
+        ``[qdot, qddot]`` with ``qddot = D1^-1 (H u + [0, tau1, tau2] - D2 qdot - D3)``.
 
     Notes
     -----
@@ -238,7 +244,7 @@ def dynamics(x: np.ndarray, u: np.ndarray | float, p: PlantParameters) -> np.nda
     force = _force_column(u, x.shape[:-1])
     v, w1, w2 = x[..., 3], x[..., 4], x[..., 5]
     acc0, acc1, acc2 = _accelerations(x[..., 1], x[..., 2], v, w1, w2, force,
-                                      _scalar_constants(p), np.sin, np.cos)
+                                      _scalar_constants(p), np.sin, np.cos, torque)
     return np.stack([v, w1, w2, acc0, acc1, acc2], axis=-1)
 
 
@@ -340,6 +346,7 @@ def rk4_step(
     dt: float,
     p: PlantParameters,
     substeps: int = 1,
+    torque: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Advance the nonlinear model by ``dt`` with ``u`` held constant (zero-order hold).
 
@@ -354,6 +361,9 @@ def rk4_step(
     p : PlantParameters
     substeps : int
         Number of equal classical RK4 steps of length ``dt / substeps``.
+    torque : (float, float), optional
+        External couples on the lower and upper link (N m), held over the interval, applied to
+        every state (see :func:`dynamics`). ``None``: none.
 
     Returns
     -------
@@ -368,13 +378,114 @@ def rk4_step(
     if x.shape == (6,):
         # One state (the closed loop's case): plain floats, about 10x faster than the arrays.
         return np.array(_rk4_scalar(tuple(x.tolist()), float(force), h, substeps,
-                                    _scalar_constants(p)))
+                                    _scalar_constants(p), torque))
     for _ in range(substeps):
-        k1 = dynamics(x, force, p)
-        k2 = dynamics(x + 0.5 * h * k1, force, p)
-        k3 = dynamics(x + 0.5 * h * k2, force, p)
-        k4 = dynamics(x + h * k3, force, p)
+        k1 = dynamics(x, force, p, torque)
+        k2 = dynamics(x + 0.5 * h * k1, force, p, torque)
+        k3 = dynamics(x + 0.5 * h * k2, force, p, torque)
+        k4 = dynamics(x + h * k3, force, p, torque)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@dataclass(frozen=True)
+class ExternalLoad:
+    """A disturbance force on the cart and couples on the links, held over ``[start, end)``.
+
+    Parameters
+    ----------
+    start, end : float
+        When the load switches on and off, s (``end > start``).
+    force : float
+        Horizontal force on the cart, N (positive towards +cart): it adds to the input ``u``
+        (generalised force on the cart coordinate, ``H = [1, 0, 0]^T``).
+    torque1, torque2 : float
+        External couples on the lower and upper link, N m. A couple does virtual work
+        ``tau_i d(theta_i)`` on the *absolute* angle of its own link, so its generalised force is
+        ``[0, tau1, tau2]``, positive in the direction of positive ``theta`` (the link's top
+        towards +cart). A motor between the links would instead act as ``[0, -tau, +tau]``
+        (equal and opposite); these are couples from outside (a tap, a gust), reacted by no other
+        body.
+    """
+
+    start: float
+    end: float
+    force: float = 0.0
+    torque1: float = 0.0
+    torque2: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("start", "end", "force", "torque1", "torque2"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+        if not self.end > self.start:
+            raise ValueError(f"end ({self.end!r}) must be after start ({self.start!r})")
+
+
+#: Switching instants closer than this share of a sub-step to a sub-step boundary are moved onto
+#: it (a split off by rounding would be a step of 1e-19 s, harmless but wasted).
+_SNAP = 1e-9
+
+
+def integrate_sample(
+    x: np.ndarray,
+    u: np.ndarray | float,
+    t0: float,
+    dt: float,
+    p: PlantParameters,
+    substeps: int = 1,
+    loads: tuple[ExternalLoad, ...] = (),
+) -> np.ndarray:
+    """Advance over ``[t0, t0 + dt]`` with ``u`` held and the external loads switched exactly.
+
+    Parameters
+    ----------
+    x : array_like, shape (6,) or (n, 6)
+        State(s) at ``t0``.
+    u : float or array_like, shape (1,), (n,) or (n, 1)
+        Cart force from the controller, N, held over the interval.
+    t0, dt : float
+        Start and length of the interval, s.
+    p : PlantParameters
+    substeps : int
+        RK4 sub-steps of length ``dt / substeps``, as in :func:`rk4_step`.
+    loads : tuple of ExternalLoad
+        Disturbance loads (the same on every state of a batch); several may overlap (they add).
+
+    Returns
+    -------
+    ndarray, same shape as ``x``
+        State(s) at ``t0 + dt``.
+
+    Notes
+    -----
+    Without a load acting in the interval this is exactly ``rk4_step(x, u, dt, p, substeps)``
+    (the same floating-point operations). Otherwise the sub-step grid is split at every instant
+    where a load switches, so each RK4 step sees a constant right-hand side: RK4 keeps its
+    fourth order on each piece, which it would lose on a step across a jump of the force (one
+    sample of 5 ms is 5 % of a 0.1 s push).
+    """
+    t1 = t0 + dt
+    active = [load for load in loads if load.start < t1 and load.end > t0]
+    if not active:
+        return rk4_step(x, u, dt, p, substeps)
+    h = dt / substeps
+    cuts = [t0 + j * h for j in range(substeps)] + [t1]
+    for load in active:
+        for s in (load.start, load.end):
+            if t0 < s < t1 and min(abs(s - c) for c in cuts) > _SNAP * h:
+                cuts.append(s)
+    cuts.sort()
+    x = np.array(x, dtype=float)
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        mid = 0.5 * (a + b)
+        on = [load for load in active if load.start <= mid < load.end]
+        if not on:
+            x = rk4_step(x, u, b - a, p)
+            continue
+        force = sum(load.force for load in on)
+        torque = (sum(load.torque1 for load in on), sum(load.torque2 for load in on))
+        x = rk4_step(x, np.asarray(u, dtype=float) + force, b - a, p, 1, torque)
     return x
 
 
@@ -383,7 +494,7 @@ def _scalar_constants(p: PlantParameters) -> tuple:
             p.damping == "relative")
 
 
-def _accelerations(th1, th2, v, w1, w2, force, k, sin, cos):
+def _accelerations(th1, th2, v, w1, w2, force, k, sin, cos, torque=None):
     """qddot = D1^-1 (H u + Q_damping - centrifugal - D3), for arrays or plain floats.
 
     ``k`` is :func:`_scalar_constants`; ``sin``/``cos`` are numpy's or math's, so the one-state
@@ -405,6 +516,9 @@ def _accelerations(th1, th2, v, w1, w2, force, k, sin, cos):
     r0 = force - v1 * v + a2 * s1 * w1**2 + a3 * s2 * w2**2
     r1 = q1_damp - a5 * s12 * w2**2 + a7 * s1
     r2 = q2_damp + a5 * s12 * w1**2 + a8 * s2
+    if torque is not None:  # (not added as zeros: the unloaded path stays bit for bit as it was)
+        r1 = r1 + torque[0]
+        r2 = r2 + torque[1]
     # D1 = [[a1, b, c], [b, a4, e], [c, e, a6]]: cofactors of the symmetric matrix.
     b, c, e = a2 * c1, a3 * c2, a5 * c12
     k00 = a4 * a6 - e * e
@@ -418,18 +532,22 @@ def _accelerations(th1, th2, v, w1, w2, force, k, sin, cos):
             (k02 * r0 + k12 * r1 + k22 * r2) / det)
 
 
-def _rhs_scalar(x, force, k):
+def _rhs_scalar(x, force, k, torque=None):
     """:func:`dynamics` for one state as a tuple of plain floats."""
     _, th1, th2, v, w1, w2 = x
-    return (v, w1, w2, *_accelerations(th1, th2, v, w1, w2, force, k, math.sin, math.cos))
+    return (v, w1, w2, *_accelerations(th1, th2, v, w1, w2, force, k, math.sin, math.cos,
+                                       torque))
 
 
-def _rk4_scalar(x, force, h, substeps, k):
+def _rk4_scalar(x, force, h, substeps, k, torque=None):
     for _ in range(substeps):
-        k1 = _rhs_scalar(x, force, k)
-        k2 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k1, strict=True)), force, k)
-        k3 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k2, strict=True)), force, k)
-        k4 = _rhs_scalar(tuple(xi + h * d for xi, d in zip(x, k3, strict=True)), force, k)
+        k1 = _rhs_scalar(x, force, k, torque)
+        k2 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k1, strict=True)), force, k,
+                         torque)
+        k3 = _rhs_scalar(tuple(xi + 0.5 * h * d for xi, d in zip(x, k2, strict=True)), force, k,
+                         torque)
+        k4 = _rhs_scalar(tuple(xi + h * d for xi, d in zip(x, k3, strict=True)), force, k,
+                         torque)
         x = tuple(xi + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
                   for xi, d1, d2, d3, d4 in zip(x, k1, k2, k3, k4, strict=True))
     return x
