@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dipctl import plant
-from dipctl.metrics import compute_metrics
+from dipctl.metrics import compute_metrics, estimate_metrics
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class SimulationResult:
     t : ndarray (n+1,)
         Sample times, s.
     x : ndarray (n+1, 6)
-        State at each sample (after any disturbance applied at that sample).
+        True state at each sample (after any reset applied at that sample).
     u : ndarray (n,)
         Input applied over each sample, N (after the actuator's saturation).
     step_times : ndarray (n,)
@@ -34,6 +34,9 @@ class SimulationResult:
         Steps where the explicit law's state was in no region and its fallback acted.
     infeasible : ndarray (n,) of bool
         Steps where the hard QP was infeasible and the soft QP's input was applied.
+    x_est : ndarray (n, 6) or None
+        The state estimate the controller was given at each sample (``None`` with the
+        ``true_state`` estimator: it was given ``x[:-1]``).
     metrics : dict
         See :func:`dipctl.metrics.compute_metrics`; extra controller counters are merged in.
     """
@@ -46,15 +49,26 @@ class SimulationResult:
     metrics: dict = field(default_factory=dict)
     fallback: np.ndarray | None = None
     infeasible: np.ndarray | None = None
+    x_est: np.ndarray | None = None
+
+    @property
+    def controller_states(self) -> np.ndarray:
+        """The states the controller was evaluated at, shape (n, 6): the estimates, or the
+        true states when it was given those."""
+        return self.x[:-1] if self.x_est is None else self.x_est
 
 
 def run(scenario, ctrl) -> SimulationResult:
     """Run the scenario's closed loop on the nonlinear plant with a controller object.
 
-    At each sample k (time k*Ts): apply the disturbances due by then (set the listed state
-    components), call the controller on the current state and time the call, saturate its output
-    to the input bounds (the actuator), and integrate the plant over one sample with RK4
-    (``simulation.substeps`` sub-steps) holding the input constant.
+    At each sample k (time k*Ts): apply the state resets due by then (set the listed state
+    components); form the controller's state (the true state, or the Kalman estimate from the
+    noisy measurements of this sample and the input of the last, see :mod:`dipctl.estimator`);
+    call the controller on it and time the call; saturate its output to the input bounds (the
+    actuator); and integrate the simulated plant (``true_plant``, else ``plant``) over one sample
+    with RK4 (``simulation.substeps`` sub-steps) holding the input constant, with the force and
+    torque disturbances switched on and off at their exact instants
+    (:func:`dipctl.plant.integrate_sample`). Metrics are taken on the true state.
 
     Parameters
     ----------
@@ -65,12 +79,16 @@ def run(scenario, ctrl) -> SimulationResult:
     if hasattr(ctrl, "reset"):
         ctrl.reset()
     name = getattr(ctrl, "name", type(ctrl).__name__)
-    params = scenario.plant_parameters()
+    from dipctl.estimator import measurement_noise, scenario_kalman
+
+    params = scenario.true_plant_parameters()
     Ts = float(scenario.sample_time)
     n = int(round(scenario.simulation.duration / Ts))
     substeps = scenario.simulation.substeps
     u_lo, u_hi = scenario.input_bounds()
     events = scenario.disturbance_events()
+    loads = scenario.disturbance_loads()
+    kalman = scenario_kalman(scenario)
 
     t = np.arange(n + 1) * Ts
     x = np.zeros((n + 1, 6))
@@ -83,6 +101,12 @@ def run(scenario, ctrl) -> SimulationResult:
         return (getattr(ctrl, "outside_partition_steps", 0), getattr(ctrl, "infeasible_steps", 0))
 
     x[0] = scenario.initial_state()
+    if kalman is not None:
+        x_est = np.zeros((n, 6))
+        noise = measurement_noise(scenario, n)
+        measured = list(kalman.measured)
+        # The filter starts from the scenario's initial state as its prior (it is known).
+        prior = x[0].copy()
     next_event = 0
     for k in range(n + 1):
         while next_event < len(events) and events[next_event][0] <= t[k] + 1e-9:
@@ -91,19 +115,27 @@ def run(scenario, ctrl) -> SimulationResult:
             next_event += 1
         if k == n:
             break
+        if kalman is None:
+            xk = x[k]
+        else:
+            if k > 0:
+                prior = kalman.predict(x_est[k - 1], u[k - 1])
+            x_est[k] = xk = kalman.correct(prior, x[k, measured] + noise[k])
         before = counters()
         start = time.perf_counter()
-        uk = ctrl.evaluate(x[k])
+        uk = ctrl.evaluate(xk)
         step_times[k] = time.perf_counter() - start
         after = counters()
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]
         u[k] = min(max(float(np.asarray(uk).reshape(-1)[0]), u_lo), u_hi)
-        x[k + 1] = plant.rk4_step(x[k], u[k], Ts, params, substeps)
+        x[k + 1] = plant.integrate_sample(x[k], u[k], t[k], Ts, params, substeps, loads)
 
-    window_start = events[-1][0] if events else 0.0
+    window_start = scenario.last_disturbance_time()
     cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)
     metrics = compute_metrics(t, x, u, step_times, window_start=window_start,
                               cart_limits=tuple(cart_limits))
+    if kalman is not None:
+        metrics.update(estimate_metrics(x[:-1], x_est))
     # Counters of the online and explicit MPC (QP steps not solved, fallback steps, steps
     # where the hard QP was infeasible and the soft one answered).
     if hasattr(ctrl, "unsolved"):
@@ -113,4 +145,5 @@ def run(scenario, ctrl) -> SimulationResult:
     if hasattr(ctrl, "infeasible_steps"):
         metrics["infeasible_steps"] = int(ctrl.infeasible_steps)
     return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
-                            metrics=metrics, fallback=fallback, infeasible=infeasible)
+                            metrics=metrics, fallback=fallback, infeasible=infeasible,
+                            x_est=x_est if kalman is not None else None)

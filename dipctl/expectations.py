@@ -35,7 +35,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from dipctl.metrics import METRIC_KEYS, TIMING_METRICS
+from dipctl.metrics import ESTIMATE_METRICS, METRIC_KEYS, TIMING_METRICS
 
 __all__ = [
     "OPERATORS",
@@ -57,8 +57,9 @@ OPERATORS = ("<", "<=", "==", ">=", ">")
 CONTROLLERS = ("lqr", "mpc", "empc")
 VERIFY = "verify"
 
-#: Metrics of every controller's run, and the counters only some controllers have.
-CONTROLLER_METRICS = tuple(METRIC_KEYS)
+#: Metrics of every controller's run (the estimate's errors are defined only with an estimator),
+#: and the counters only some controllers have.
+CONTROLLER_METRICS = tuple(METRIC_KEYS) + ESTIMATE_METRICS
 EXTRA_METRICS = {"mpc": ("unsolved_steps", "infeasible_steps"),
                  "empc": ("outside_partition_steps", "infeasible_steps")}
 #: The findings of :func:`dipctl.verify.verify_law` (plus the number of regions).

@@ -23,6 +23,15 @@ METRIC_KEYS = (
 )
 #: Metrics that depend on the machine's speed, not on the numbers (they vary run to run).
 TIMING_METRICS = ("step_time_mean_us", "step_time_max_us")
+#: With a state estimator (``measurement.estimator: kalman``): the RMS over the run of the
+#: estimate's error per state component, in the units of the other metrics (m, deg, m/s, deg/s).
+ESTIMATE_METRICS = (
+    "estimate_rms_error_cart_m", "estimate_rms_error_theta1_deg",
+    "estimate_rms_error_theta2_deg", "estimate_rms_error_cart_velocity_mps",
+    "estimate_rms_error_theta1_rate_degps", "estimate_rms_error_theta2_rate_degps",
+)
+#: Factor from SI/radians to the unit of each ESTIMATE_METRICS entry.
+_ESTIMATE_SCALE = (1.0, 180.0 / math.pi, 180.0 / math.pi, 1.0, 180.0 / math.pi, 180.0 / math.pi)
 
 
 def settling_time(t, y, fraction: float = SETTLING_FRACTION):
@@ -108,6 +117,30 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         "step_time_mean_us": float(st.mean()) if st.size else None,
         "step_time_max_us": float(st.max()) if st.size else None,
     }
+
+
+def estimate_metrics(x, x_est) -> dict:
+    """RMS error of the state estimate per component (:data:`ESTIMATE_METRICS`).
+
+    Parameters
+    ----------
+    x : ndarray (n, 6)
+        True states at the samples where the controller was called (SI units, radians).
+    x_est : ndarray (n, 6)
+        The estimates it was given there.
+
+    Returns
+    -------
+    dict
+        ``sqrt(mean_k (x_est - x)^2)`` per component in m, deg, m/s, deg/s (None for no samples
+        or a non-finite error).
+    """
+    err = np.asarray(x_est, float) - np.asarray(x, float)
+    out = {}
+    for j, (key, scale) in enumerate(zip(ESTIMATE_METRICS, _ESTIMATE_SCALE, strict=True)):
+        value = float(np.sqrt(np.mean(err[:, j] ** 2))) * scale if err.shape[0] else None
+        out[key] = value if value is not None and math.isfinite(value) else None
+    return out
 
 
 def json_safe(value):

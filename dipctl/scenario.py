@@ -70,8 +70,12 @@ __all__ = [
     "Box",
     "Regions",
     "Disturbance",
+    "LinkTorques",
     "Simulation",
     "StateValues",
+    "NoiseValues",
+    "Measurement",
+    "TruePlant",
 ]
 
 
@@ -506,6 +510,8 @@ class StateValues(_Model):
                 problems.append(((key,), f"must be > 0 (got {value:g})"))
             elif self.value_rule == "positive" and not si >= 1e-6:
                 problems.append(((key,), f"must be >= 1e-06 in SI units (got {value:g})"))
+            elif self.value_rule == "noise" and not value >= 0:
+                problems.append(((key,), f"must be >= 0 (a standard deviation), got {value:g}"))
             elif self.value_rule == "share":
                 if key in DEGREE_KEYS:
                     rad = DEGREE_KEYS[key]
@@ -541,6 +547,12 @@ class PositiveStateValues(StateValues):
     """State values that must all be > 0 (largest acceptable values for Bryson's rule)."""
 
     value_rule: ClassVar[str] = "positive"
+
+
+class NoiseValues(StateValues):
+    """Standard deviations (>= 0) of the measurement noise per state component (SI or _deg)."""
+
+    value_rule: ClassVar[str] = "noise"
 
 
 class ShareValues(StateValues):
@@ -907,16 +919,53 @@ class Regions(_Model):
     )
 
 
+#: Couples on the links (N m): the same range as the forces.
+Torque = _between(-1e6, 1e6)
+#: How long a force or couple is held (s): from a tap to any run.
+HoldTime = _between(0.0, 1e6, open_low=True)
+
+
+class LinkTorques(_Model):
+    """External couples on the links (N m), each on its own link's absolute angle."""
+
+    theta1: Torque | None = Field(None, description="couple on the lower link (N m), +theta1")
+    theta2: Torque | None = Field(None, description="couple on the upper link (N m), +theta2")
+
+
 class Disturbance(_Model):
-    """At ``time``, set the listed state components to the given values (study case 4)."""
+    """One disturbance: set state components at ``time`` (study case 4), or push.
+
+    ``{time, set}`` overwrites the listed state components at ``time``. ``{time, force,
+    duration}`` holds a force on the cart and ``{time, torque, duration}`` couples on the links
+    (both may be given in one entry) over ``[time, time + duration)``, inside the integration
+    (switched at the exact instants, also within a sample).
+    """
 
     time: NonNegativeReal = Field(description="when (s), 0 <= time <= simulation.duration")
-    set: StateValues = Field(description="state components and the values they are set to")
+    set: StateValues | None = Field(
+        None, description="state components and the values they are set to")
+    force: Force | None = Field(
+        None, description="force on the cart (N), held for duration, within ±1e6")
+    torque: LinkTorques | None = Field(
+        None, description="couples on the links (N m), held for duration, within ±1e6")
+    duration: HoldTime | None = Field(
+        None, description="how long force/torque is held (s), > 0, <= 1e6")
 
     @model_validator(mode="after")
-    def _check_not_empty(self):
-        if not self.set.given():
+    def _check_kind(self):
+        push = self.force is not None or self.torque is not None
+        if self.set is not None and (push or self.duration is not None):
+            key = "duration" if not push else ("force" if self.force is not None else "torque")
+            _fail([((key,), "a disturbance either sets states (set) or pushes (force/torque "
+                            "with duration): write two entries")])
+        if self.set is None and not push:
+            _fail([((), "give set (state values), or force and/or torque with duration")])
+        if self.set is not None and not self.set.given():
             _fail([(("set",), "must give at least one state component")])
+        if push and self.duration is None:
+            _fail([(("duration",), "required with force or torque: how long it is held (s)")])
+        if self.torque is not None and self.torque.theta1 is None and self.torque.theta2 is None:
+            _fail([(("torque",), "must give theta1 and/or theta2 (N m)")])
         return self
 
 
@@ -932,7 +981,8 @@ class Simulation(_Model):
         "±1000 (SI), and a link rate times the RK4 step at most 0.5 rad"
     )
     disturbances: tuple[Disturbance, ...] = Field(
-        (), description="state resets during the run (values as for initial_state)")
+        (), description="state resets ({time, set}, values as for initial_state) and pushes "
+        "({time, force and/or torque, duration})")
 
     @field_validator("disturbances")
     @classmethod
@@ -948,6 +998,92 @@ class Simulation(_Model):
         if problems:
             _fail(problems)
         return value
+
+
+StateName = Literal["cart", "theta1", "theta2", "cart_velocity", "theta1_rate", "theta2_rate"]
+#: Seeds of the noise: numpy's generators take any non-negative integer; 2^63 keeps it an int64.
+Seed = _between(0, 2**63 - 1, kind=int)
+
+
+class Measurement(_Model):
+    """What the controllers see: measured states, their noise and the estimator.
+
+    The default (every state measured, no noise, ``true_state``) is full-state feedback on the
+    true state, as without this section.
+    """
+
+    states: tuple[StateName, ...] = Field(
+        STATE_NAMES, min_length=1, description="measured state components, unique (default all)")
+    noise: NoiseValues = Field(
+        NoiseValues(), description="standard deviation of the Gaussian noise on each measured "
+        "component (m, rad, m/s, rad/s, or deg with _deg keys), >= 0; not given: 0")
+    seed: Seed = Field(0, description="seed of the noise (the same draws for every controller)")
+    estimator: Literal["true_state", "kalman"] = Field(
+        "true_state", description="true_state: the controllers get the true state (the "
+        "measurements are not used); kalman: a steady-state Kalman filter on the design model")
+    process_noise: _between(0.0, 1e6, open_low=True) = Field(
+        1.0, description="Kalman design: standard deviation (N) of a force noise on the cart, "
+        "per sample, that stands for everything the model misses; > 0, <= 1e6")
+
+    @field_validator("states")
+    @classmethod
+    def _check_unique_states(cls, value):
+        problems = [((i,), f"duplicate state {name!r}")
+                    for i, name in enumerate(value) if name in value[:i]]
+        if problems:
+            _fail(problems)
+        return value
+
+    @model_validator(mode="after")
+    def _check_noise(self):
+        problems = []
+        std = self.noise.si()
+        for key in self.noise.given():
+            name = DEGREE_KEYS.get(key, key)
+            if name not in self.states:
+                problems.append((("noise", key), f"{name} is not measured (measurement.states)"))
+        if self.estimator == "kalman":
+            for i, name in enumerate(self.states):
+                if not std.get(_STATE_INDEX[name], 0.0) > 0:
+                    problems.append((("states", i), f"the Kalman filter needs a noise > 0 on "
+                                     f"each measured state (its covariance); give noise.{name}"))
+        if problems:
+            _fail(problems)
+        return self
+
+    def measured_indices(self) -> tuple[int, ...]:
+        """Indices of the measured components in the state, in the order of ``states``."""
+        return tuple(_STATE_INDEX[name] for name in self.states)
+
+    def noise_std(self) -> np.ndarray:
+        """Standard deviations of the measured components, SI/radians, shape (m,)."""
+        std = self.noise.si()
+        return np.array([std.get(i, 0.0) for i in self.measured_indices()])
+
+
+class TruePlant(_Model):
+    """The simulated plant where it differs from ``plant`` (the controllers' design model).
+
+    Each field not given is the ``plant`` value.
+    """
+
+    cart_mass: Mass | None = Field(None, description="cart mass m (kg), 0.001..1000")
+    link1_mass: Mass | None = Field(None, description="lower link mass m1 (kg), 0.001..1000")
+    link2_mass: Mass | None = Field(None, description="upper link mass m2 (kg), 0.001..1000")
+    link1_length: Length | None = Field(None, description="lower link length L1 (m), 0.01..100")
+    link2_length: Length | None = Field(None, description="upper link length L2 (m), 0.01..100")
+    cart_friction: Damping | None = Field(None, description="cart friction v1 (N s/m), 0..1000")
+    link1_damping: Damping | None = Field(
+        None, description="damping at the cart pivot v2 (N m s/rad), 0..1000")
+    link2_damping: Damping | None = Field(
+        None, description="damping at the joint between the links v3 (N m s/rad), 0..1000")
+    gravity: Gravity | None = Field(None, description="g (m/s^2), 0.01..100")
+    damping: Literal["absolute", "relative"] | None = Field(
+        None, description="absolute or relative link damping")
+
+    def given(self) -> dict:
+        """The fields given, by name."""
+        return {k: v for k in type(self).model_fields if (v := getattr(self, k)) is not None}
 
 
 ControllerName = Literal["lqr", "mpc", "empc"]
@@ -973,6 +1109,12 @@ class Scenario(_Model):
     mpc: MPC = Field(MPC(), description="MPC formulation")
     regions: Regions = Field(Regions(), description="explicit partition")
     simulation: Simulation = Field(Simulation(), description="closed-loop simulation")
+    true_plant: TruePlant | None = Field(
+        None, description="the simulated plant where it differs from plant (model mismatch); "
+        "the controllers are designed on plant")
+    measurement: Measurement = Field(
+        Measurement(), description="measured states, noise and estimator (default: the true "
+        "state)")
     controllers: tuple[ControllerName, ...] = Field(
         ("lqr", "mpc", "empc"), min_length=1, description="controllers to run, unique"
     )
@@ -1070,6 +1212,29 @@ class Scenario(_Model):
             _fail(problems)
         return self
 
+    @model_validator(mode="after")
+    def _check_estimator(self):
+        # The Kalman filter's Riccati equation has a stabilising solution only if every mode of
+        # the design model that does not decay (|z| >= 1) shows in the measured states (PBH).
+        meas = self.measurement
+        if meas.estimator != "kalman" or not self.unstable_eigenvalue() * self.sample_time \
+                <= MAX_LAMBDA_TS:
+            return self
+        from dipctl.plant import discretize, linearize
+
+        A, _ = discretize(*linearize(self.plant_parameters()), self.sample_time)
+        C = np.eye(len(STATE_NAMES))[list(meas.measured_indices())]
+        for z in np.linalg.eigvals(A):
+            if abs(z) >= 1.0 - 1e-9:
+                pbh = np.vstack([z * np.eye(len(A)) - A, C])
+                sv = np.linalg.svd(pbh, compute_uv=False)
+                if sv[-1] <= 1e-9 * sv[0]:
+                    _fail([(("measurement", "states"),
+                            f"the design model's mode z = {z:.6g} does not show in the measured "
+                            f"states {list(meas.states)}: no Kalman filter can estimate it; "
+                            "measure more states (e.g. cart, theta1, theta2)")])
+        return self
+
     def _integration_problems(self) -> list:
         """States and inputs the RK4 step (Ts / substeps) cannot follow without diverging."""
         from dipctl.plant import linearize
@@ -1079,7 +1244,7 @@ class Scenario(_Model):
         problems = []
         sets = [(("simulation", "initial_state"), sim.initial_state)]
         sets += [(("simulation", "disturbances", i, "set"), d.set)
-                 for i, d in enumerate(sim.disturbances)]
+                 for i, d in enumerate(sim.disturbances) if d.set is not None]
         for where, values in sets:
             for key, value in values.given().items():
                 si = math.radians(value) if key in DEGREE_KEYS else value
@@ -1088,16 +1253,38 @@ class Scenario(_Model):
                                      f"{value:g} turns the link by {abs(si) * h:.3g} rad in one "
                                      f"RK4 step of {h:g} s (at most {MAX_TURN_PER_STEP:g}): "
                                      "raise simulation.substeps or give a smaller rate"))
-        with np.errstate(all="ignore"):
-            _, Bc = linearize(self.plant_parameters())
+        from dipctl.plant import mass_matrix
+
         u_max = max(abs(v) for v in self.mpc.input_bounds)
-        kick = float(np.abs(Bc[4:6]).max()) * u_max * h * h
-        if not kick <= MAX_KICK_PER_STEP:
-            problems.append((("mpc", "input_bounds"),
-                             f"the full input ({u_max:g} N) turns a link by {kick:.3g} rad in one "
-                             f"RK4 step of {h:g} s (at most {MAX_KICK_PER_STEP:g}): the "
-                             "simulation would diverge; narrow the bounds or raise "
-                             "simulation.substeps"))
+        # The largest disturbance force and couples that can act at once (they add).
+        pushes = [d for d in sim.disturbances if d.set is None]
+        push_force = sum(abs(d.force or 0.0) for d in pushes)
+        push_torque = [sum(abs(getattr(d.torque, j) or 0.0) for d in pushes if d.torque)
+                       for j in ("theta1", "theta2")]
+        plants = [((), self.plant_parameters())]
+        if self.true_plant is not None:
+            plants.append((("true_plant",), self.true_plant_parameters()))
+        for where, params in plants:
+            with np.errstate(all="ignore"):
+                _, Bc = linearize(params)
+                d1_inv = np.linalg.inv(mass_matrix(np.zeros(3), params))
+            what = "" if not where else " of the true plant"
+            kick = float(np.abs(Bc[4:6]).max()) * u_max * h * h
+            if not kick <= MAX_KICK_PER_STEP:
+                problems.append((("mpc", "input_bounds"),
+                                 f"the full input ({u_max:g} N) turns a link{what} by {kick:.3g} "
+                                 f"rad in one RK4 step of {h:g} s (at most "
+                                 f"{MAX_KICK_PER_STEP:g}): the simulation would diverge; narrow "
+                                 "the bounds or raise simulation.substeps"))
+            # The input and the pushes together: the angle one RK4 step adds to a link.
+            gen = np.array([u_max + push_force, *push_torque])
+            push_kick = float((np.abs(d1_inv[1:]) @ gen).max()) * h * h if pushes else 0.0
+            if kick <= MAX_KICK_PER_STEP and not push_kick <= MAX_KICK_PER_STEP:
+                problems.append((("simulation", "disturbances"),
+                                 f"the input and the pushes together turn a link{what} by "
+                                 f"{push_kick:.3g} rad in one RK4 step of {h:g} s (at most "
+                                 f"{MAX_KICK_PER_STEP:g}): the simulation would diverge; give "
+                                 "smaller forces or couples, or raise simulation.substeps"))
         return problems
 
     def constraint_rows(self) -> int:
@@ -1138,8 +1325,42 @@ class Scenario(_Model):
         return [check_expectation(text, self.controllers) for text in self.expectations]
 
     def plant_parameters(self) -> PlantParameters:
-        """The plant parameters as the dataclass the dynamics use."""
+        """The plant parameters as the dataclass the dynamics use (the design model)."""
         return PlantParameters(**self.plant.model_dump())
+
+    def true_plant_parameters(self) -> PlantParameters:
+        """The simulated plant: ``plant`` with the fields ``true_plant`` gives replaced."""
+        if self.true_plant is None:
+            return self.plant_parameters()
+        return PlantParameters(**{**self.plant.model_dump(), **self.true_plant.given()})
+
+    def disturbance_loads(self) -> tuple:
+        """The force and torque disturbances as :class:`dipctl.plant.ExternalLoad`, by start.
+
+        Returns
+        -------
+        tuple of ExternalLoad
+            ``start = time``, ``end = time + duration`` (s), force (N), couples (N m).
+        """
+        from dipctl.plant import ExternalLoad
+
+        loads = []
+        for d in self.simulation.disturbances:
+            if d.set is not None:
+                continue
+            torque = d.torque or LinkTorques()
+            loads.append(ExternalLoad(start=float(d.time), end=float(d.time + d.duration),
+                                      force=float(d.force or 0.0),
+                                      torque1=float(torque.theta1 or 0.0),
+                                      torque2=float(torque.theta2 or 0.0)))
+        return tuple(sorted(loads, key=lambda load: load.start))
+
+    def last_disturbance_time(self) -> float:
+        """When the last disturbance (a reset, or the start of a push) happens, s; 0 if none.
+
+        The metrics' peaks and settling times are taken from then on.
+        """
+        return max((float(d.time) for d in self.simulation.disturbances), default=0.0)
 
     def weight_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Stage weights.
@@ -1159,11 +1380,11 @@ class Scenario(_Model):
         return x0
 
     def disturbance_events(self) -> list[tuple[float, dict[int, float]]]:
-        """The disturbances as ``(time, {state index: value})``, sorted by time (stable).
-
-        Values are SI/radians.
+        """The state resets (``{time, set}`` disturbances) as ``(time, {state index: value})``,
+        sorted by time (stable). Values are SI/radians. The pushes: :meth:`disturbance_loads`.
         """
-        events = [(float(d.time), d.set.si()) for d in self.simulation.disturbances]
+        events = [(float(d.time), d.set.si()) for d in self.simulation.disturbances
+                  if d.set is not None]
         return sorted(events, key=lambda event: event[0])
 
     def box_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -157,7 +157,7 @@ INVALID = {
                           "    - time: 1\n      set: {}\n", 5,
                           "simulation.disturbances.0.set", "at least one state component"),
     "disturbance without set": ("name: t\nsimulation:\n  disturbances:\n    - time: 1\n", 4,
-                                "simulation.disturbances.0.set", "required key is missing"),
+                                "simulation.disturbances.0", "give set (state values), or force"),
     "Q not symmetric": ("name: t\nweights:\n  R: 1\n  Q:\n"
                         "    - [1, 0.5, 0, 0, 0, 0]\n    - [0, 1, 0, 0, 0, 0]\n"
                         "    - [0, 0, 1, 0, 0, 0]\n    - [0, 0, 0, 1, 0, 0]\n"
@@ -630,7 +630,7 @@ def test_json_schema():
     assert isinstance(schema, dict)
     assert set(schema["properties"]) == {
         "name", "description", "plant", "sample_time", "weights", "mpc", "regions",
-        "simulation", "controllers", "expectations"}
+        "simulation", "true_plant", "measurement", "controllers", "expectations"}
     assert schema["required"] == ["name"]
     assert schema["additionalProperties"] is False
     import json
@@ -688,7 +688,7 @@ def test_packaged_scenarios_write_every_section():
             continue
         data = read_yaml(path.read_text(encoding="utf-8")).data
         assert set(data) == set(Scenario.model_fields), path.name
-        for section in ("plant", "mpc", "regions", "simulation"):
+        for section in ("plant", "mpc", "regions", "simulation", "measurement"):
             model = Scenario.model_fields[section].annotation
             assert set(data[section]) == set(model.model_fields), (path.name, section)
 

@@ -77,6 +77,15 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
 
 # The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a
 # minute to build on two cores; it is cached in regions_cache/ after the first run.
+true_plant: null             # the simulated plant is `plant`: no model mismatch (as in the study)
+
+measurement:                 # the controllers see the true state (full-state feedback, the study)
+  states: [cart, theta1, theta2, cart_velocity, theta1_rate, theta2_rate]
+  noise: {}                  # standard deviations per measured state; none
+  seed: 0
+  estimator: true_state      # or kalman (needs noise > 0 on every measured state)
+  process_noise: 1.0         # N, the Kalman design's force noise (unused with true_state)
+
 controllers: [lqr, mpc, empc]
 
 # Checked by `dipctl compare`. With the study's hold tail the hard QP loses feasibility along

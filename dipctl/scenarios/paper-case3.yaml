@@ -73,6 +73,15 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
     theta2_deg: -2           # deg
   disturbances: []           # none in this case
 
+true_plant: null             # the simulated plant is `plant`: no model mismatch (as in the study)
+
+measurement:                 # the controllers see the true state (full-state feedback, the study)
+  states: [cart, theta1, theta2, cart_velocity, theta1_rate, theta2_rate]
+  noise: {}                  # standard deviations per measured state; none
+  seed: 0
+  estimator: true_state      # or kalman (needs noise > 0 on every measured state)
+  process_noise: 1.0         # N, the Kalman design's force noise (unused with true_state)
+
 controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
 
 # What the study claims for this case (section 6). They are checked by `dipctl compare` and shown
