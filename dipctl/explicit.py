@@ -40,10 +40,12 @@ def partition_settings(problem: MPCProblem, tol: float, cover: dict | None = Non
 
 def closed_loop_definition(scenario) -> dict:
     """The numbers that fix a scenario's closed loop besides its QP (for the cache key): plant,
-    sample time, initial state, disturbances, duration, sub-steps, the soft penalty."""
+    sample time, initial state, disturbances, duration, sub-steps, the soft penalty; and, only
+    where a scenario gives them (so the keys of the others do not change), the pushes, the true
+    plant and the measurement (noise, seed, estimator)."""
     import dataclasses
 
-    return {
+    out = {
         "plant": {k: (v if isinstance(v, str) else float(v))
                   for k, v in dataclasses.asdict(scenario.plant_parameters()).items()},
         "sample_time": float(scenario.sample_time),
@@ -54,6 +56,18 @@ def closed_loop_definition(scenario) -> dict:
         "substeps": int(scenario.simulation.substeps),
         "soft_penalty": float(scenario.mpc.soft_penalty),
     }
+    loads = scenario.disturbance_loads()
+    if loads:
+        out["loads"] = [dataclasses.asdict(load) for load in loads]
+    if scenario.true_plant_parameters() != scenario.plant_parameters():
+        out["true_plant"] = {k: (v if isinstance(v, str) else float(v)) for k, v in
+                             dataclasses.asdict(scenario.true_plant_parameters()).items()}
+    meas = scenario.measurement
+    if meas.estimator != "true_state":
+        out["measurement"] = {"states": list(meas.states), "noise": meas.noise_std().tolist(),
+                              "seed": int(meas.seed), "estimator": meas.estimator,
+                              "process_noise": float(meas.process_noise)}
+    return out
 
 
 def box_warnings(scenario) -> list[str]:
@@ -100,7 +114,8 @@ def closed_loop_cover(scenario):
     if scenario.simulation.duration > limit:
         scenario = scenario.model_copy(update={"simulation": scenario.simulation.model_copy(
             update={"duration": limit})})
-    return run(scenario, online_mpc(scenario)).x[:-1]
+    # The states the controller is evaluated at: with an estimator, the estimates.
+    return run(scenario, online_mpc(scenario)).controller_states
 
 
 @dataclass(frozen=True)

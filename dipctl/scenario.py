@@ -1271,7 +1271,7 @@ class Scenario(_Model):
             what = "" if not where else " of the true plant"
             kick = float(np.abs(Bc[4:6]).max()) * u_max * h * h
             if not kick <= MAX_KICK_PER_STEP:
-                problems.append((("mpc", "input_bounds"),
+                problems.append((where or ("mpc", "input_bounds"),
                                  f"the full input ({u_max:g} N) turns a link{what} by {kick:.3g} "
                                  f"rad in one RK4 step of {h:g} s (at most "
                                  f"{MAX_KICK_PER_STEP:g}): the simulation would diverge; narrow "

@@ -7,9 +7,12 @@ the nonlinear plant), but all trajectories advance together: :func:`dipctl.plant
 explicit MPC through :class:`~dipctl.fastlaw.FastLaw` (with the scenario's fallback where a state
 is outside the partition), the online MPC (``mpc``, on request) one QP per trajectory and step.
 
-Plant variations (``param_spread``) scale the masses and lengths of the simulated plant (not the
-controller's model, which stays nominal): ``param_sets`` random draws, uniform within ±spread %,
-plus the nominal plant; every initial state runs with every set.
+Plant variations (``param_spread``) scale the masses and lengths of the simulated plant (the
+scenario's ``true_plant``, else its ``plant``; not the controller's model, which stays ``plant``):
+``param_sets`` random draws, uniform within ±spread %, plus the simulated plant itself; every
+initial state runs with every set. The scenario's pushes (force and torque disturbances) act as
+in :func:`dipctl.closed_loop.run`. The controllers act on the true state: the ``measurement``
+section (noise, Kalman estimate) is not simulated by a sweep.
 
 The result holds, per controller, the per-trajectory metrics (the same definitions as
 :func:`dipctl.metrics.compute_metrics`: ``stabilized``, peaks, ``cart_limit_held``), the share
@@ -89,7 +92,8 @@ class SweepResult:
     initial_states : ndarray, shape (n, 6)
         SI units / radians.
     param_sets : list of dict
-        Plant parameters of each set (set 0 is the scenario's own plant).
+        Plant parameters of each set (set 0 is the scenario's simulated plant: ``true_plant``,
+        else ``plant``).
     metrics : dict
         ``metrics[controller][key]`` is an ndarray of shape (n_sets, n) for every key of
         ``SWEEP_METRICS`` (peaks in m, deg, N over the window after the last disturbance, as in
@@ -285,7 +289,8 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
     substeps = scenario.simulation.substeps
     u_lo, u_hi = scenario.input_bounds()
     events = scenario.disturbance_events()
-    window_start = events[-1][0] if events else 0.0
+    loads = scenario.disturbance_loads()
+    window_start = scenario.last_disturbance_time()
     lo, hi = scenario.mpc.cart_bounds or (-0.5, 0.5)
     t = np.arange(n_steps + 1) * Ts
     x = np.array(X0, float)
@@ -318,7 +323,7 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
                 us[k] = u
             if in_window:
                 np.maximum(peaks["u"], np.abs(u), out=peaks["u"])
-            x = plant.rk4_step(x, u, Ts, params, substeps)
+            x = plant.integrate_sample(x, u, t[k], Ts, params, substeps, loads)
             if progress is not None and k % 50 == 0:
                 tick(50 * n)
     finite_end = np.isfinite(x).all(axis=1)
@@ -396,7 +401,7 @@ def sweep(scenario, controllers=("lqr", "empc"), *, grid=None, samples=None, see
         for name in map_axes:
             _component(name)
         X0, spec = _sample_states(int(samples), ranges, seed, base, map_axes, bins)
-    psets = _param_sets(scenario.plant_parameters(), param_spread, int(param_sets), seed)
+    psets = _param_sets(scenario.true_plant_parameters(), param_spread, int(param_sets), seed)
     Ts = float(scenario.sample_time)
     dur = float(duration if duration is not None else scenario.simulation.duration)
     n_steps = int(round(dur / Ts))

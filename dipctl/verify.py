@@ -264,14 +264,15 @@ def verify_law(partition, problem, samples: int = DEFAULT_SAMPLES, seed: int = 0
 
 
 def closed_loop_states(scenario, empc=None, cache_dir=None):
-    """Every state the scenario's controllers visit in its closed loop: (k, 6)."""
+    """Every state the scenario's controllers are evaluated at in its closed loop (the true
+    states, or with an estimator the estimates): (k, 6)."""
     from dipctl.simulation import simulate
 
     out = []
     for name in scenario.controllers:
         ctrl = empc if name == "empc" and empc is not None else name
         kwargs = {"cache_dir": cache_dir} if ctrl == "empc" else {}
-        out.append(simulate(scenario, ctrl, **kwargs).x[:-1])
+        out.append(simulate(scenario, ctrl, **kwargs).controller_states)
     return np.vstack(out) if out else np.zeros((0, 6))
 
 
