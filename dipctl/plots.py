@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FORMATS", "active_set_label", "figure_bytes", "partition_figure",
-           "response_figure", "save", "sweep_figure"]
+           "response_figure", "robustness_figure", "save", "sweep_figure"]
 
 #: File suffixes :func:`save` writes.
 FORMATS = (".png", ".svg")
@@ -494,15 +494,97 @@ def scenario_response_figure(scenario, runs: dict, law=None, marks=(), title: st
     explicit law) the explicit MPC's region per step."""
     from dipctl.io import explicit_trace
 
-    events = [t for t, _ in scenario.disturbance_events()]
+    events = sorted(float(d.time) for d in scenario.simulation.disturbances)
     regions = None
     if law is not None and "empc" in runs:
-        regions = explicit_trace(law, runs["empc"].x[:-1])[0]
+        # (the regions of the states the law was evaluated at: with an estimator, the estimates)
+        regions = explicit_trace(law, runs["empc"].controller_states)[0]
     return response_figure(
         runs, title=title or f"{scenario.name}: closed loop on the nonlinear plant",
         cart_limits=tuple(scenario.mpc.cart_bounds or (-0.5, 0.5)),
         input_bounds=scenario.input_bounds(), events=events,
-        window_start=events[-1] if events else 0.0, regions=regions, marks=marks)
+        window_start=scenario.last_disturbance_time(), regions=regions, marks=marks)
+
+
+def robustness_figure(scenario, runs: dict, nominal: dict, title: str | None = None):
+    """What the scenario's noise, estimator and model mismatch do to each controller.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario run (its pushes are shaded).
+    runs : dict name -> SimulationResult
+        The scenario's runs (true states solid).
+    nominal : dict name -> SimulationResult
+        The same scenario with the true state fed back and the true plant equal to the model
+        (the pushes alone): thin dotted lines in the same colours.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib Figure
+        Cart (m), θ1, θ2 (deg), u (N), and the estimate's error in θ1 (deg) per controller
+        (``x_est - x``; absent without an estimator).
+    """
+    plt = _pyplot()
+    from matplotlib.patches import Patch
+
+    fig, axes = plt.subplots(5, 1, figsize=(7.5, 9.5), sharex=True, layout="constrained")
+    labels = ("cart (m)", "θ1 (deg)", "θ2 (deg)", "u (N)", "θ1 estimate\nerror (deg)")
+    handles = []
+    for name, run in runs.items():
+        style = LINE_STYLES.get(name, {"color": "#009E73", "lw": 1.3, "ls": "-"})
+        colour = style["color"]
+        # Thin solid lines here (not the response figure's wide/dashed pair): the runs with
+        # noise differ visibly, and the explicit and online MPC still lie on each other.
+        kw = {"color": colour, "lw": 1.1 if name != "mpc" else 2.6,
+              "alpha": 0.55 if name == "mpc" else 1.0, "ls": style.get("ls", "-")}
+        for k in range(3):
+            axes[k].plot(run.t, run.x[:, k] * DISPLAY[k], **kw)
+        axes[3].step(run.t[:-1], run.u, where="post", **kw)
+        if run.x_est is not None:
+            axes[4].plot(run.t[:-1], np.degrees(run.x_est[:, 1] - run.x[:-1, 1]), **kw)
+        handles.append(plt.Line2D([], [], label=f"{LABELS.get(name, name)}", **kw))
+        ref = nominal.get(name)
+        if ref is not None:
+            for k in range(3):
+                axes[k].plot(ref.t, ref.x[:, k] * DISPLAY[k], color=colour, lw=1.0,
+                             ls=(0, (1, 1.5)), zorder=5)
+    if nominal:
+        handles.append(plt.Line2D([], [], color="#555555", lw=1.0, ls=(0, (1, 1.5)),
+                                  label="the push alone (true state, model = plant)"))
+    for load in scenario.disturbance_loads():
+        for ax in axes:
+            ax.axvspan(load.start, load.end, color="#CC3311", alpha=0.15, lw=0, zorder=0)
+    if scenario.disturbance_loads():
+        handles.append(Patch(facecolor="#CC3311", alpha=0.3, label="push (force/torque)"))
+    for t_event, _ in scenario.disturbance_events():
+        for ax in axes:
+            ax.axvline(t_event, color="#555555", ls="--", lw=1.0)
+    meas = scenario.measurement
+    std = dict(zip(meas.measured_indices(), meas.noise_std(), strict=True))
+    if std.get(1):
+        band = math.degrees(std[1])
+        axes[4].axhspan(-band, band, color="#777777", alpha=0.2, lw=0, zorder=0)
+        handles.append(Patch(facecolor="#777777", alpha=0.3,
+                             label=f"±1σ of the θ1 measurement ({band:.2g}°)"))
+    for ax, label in zip(axes, labels, strict=True):
+        ax.axhline(0.0, color="#555555", lw=0.6, zorder=1)
+        ax.grid(True, alpha=0.3)
+        ax.set_ylabel(label)
+    axes[-1].set_xlabel("t (s)")
+    what = []
+    if meas.estimator != "true_state":
+        what.append(f"{meas.estimator} estimate from " + ", ".join(meas.states))
+    if scenario.true_plant is not None and scenario.true_plant.given():
+        what.append("true plant: " + ", ".join(f"{k} {v:g}" if not isinstance(v, str)
+                                               else f"{k} {v}"
+                                               for k, v in scenario.true_plant.given().items()))
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, fontsize=7,
+               frameon=False)
+    fig.suptitle(title or f"{scenario.name}: robustness" + (f"\n({'; '.join(what)})"
+                                                            if what else ""), fontsize=9)
+    return fig
 
 
 def scenario_partition_figure(name: str, partition, problem, planes=((0, 1),), at=None,

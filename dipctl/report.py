@@ -34,7 +34,7 @@ import numpy as np
 from dipctl.console import CONTROLLER_LABELS, fmt_pct, fmt_vec
 from dipctl.console import fmt_doc as fmt
 from dipctl.design import linear_model, lqr_design
-from dipctl.metrics import METRIC_KEYS
+from dipctl.metrics import ESTIMATE_METRICS, METRIC_KEYS
 from dipctl.scenario import Scenario, load_scenario, packaged_scenarios, parse_scenario
 
 # --------------------------------------------------------------------------------------------
@@ -203,6 +203,8 @@ class CaseResult:
     section_png: str | None
     #: The case whose section figure this one shares (the same partition), or None.
     section_of: str | None = None
+    #: The robustness figure (noise, estimator, mismatch against the pushes alone), or None.
+    robustness_png: str | None = None
 
 
 def _resolve(item) -> Scenario:
@@ -213,10 +215,26 @@ def _resolve(item) -> Scenario:
 
 def default_scenarios() -> list[Path]:
     """The packaged study cases ``paper-*.yaml``, then ``cart-push.yaml`` (beyond the study: the
-    cart bound that the study could not impose, holding the track where LQR leaves it)."""
+    cart bound that the study could not impose, holding the track where LQR leaves it) and
+    ``robust-push.yaml`` (a push, noisy encoders, a Kalman estimate and a heavier link)."""
     found = packaged_scenarios()
     return ([p for p in found if p.name.startswith("paper-")]
-            + [p for p in found if p.name == "cart-push.yaml"])
+            + [p for p in found if p.name == "cart-push.yaml"]
+            + [p for p in found if p.name == "robust-push.yaml"])
+
+
+def is_robustness_case(scenario: Scenario) -> bool:
+    """True if the scenario has a state estimator or a true plant unlike its model."""
+    return (scenario.measurement.estimator != "true_state"
+            or scenario.true_plant_parameters() != scenario.plant_parameters())
+
+
+def nominal_variant(scenario: Scenario) -> Scenario:
+    """The scenario with the true state fed back and the true plant equal to the model (its
+    pushes and resets kept): the reference of the robustness figure."""
+    from dipctl.scenario import Measurement
+
+    return scenario.model_copy(update={"measurement": Measurement(), "true_plant": None})
 
 
 def _partition_digest(partition) -> str:
@@ -255,6 +273,15 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
     response = f"{name}-response.png"
     plots.save(plots.scenario_response_figure(scenario, runs, law, study_marks(name, runs)),
                out_dir / response)
+    robustness = None
+    if is_robustness_case(scenario):
+        # The controllers again on the pushes alone (the explicit MPC's partition is the same:
+        # the design does not change; its fallback answers where the cover differs).
+        nominal = nominal_variant(scenario)
+        ref = {c: simulate(nominal, c, **({"cache_dir": cache_dir} if c == "empc" else {}))
+               for c in scenario.controllers}
+        robustness = f"{name}-robustness.png"
+        plots.save(plots.robustness_figure(scenario, runs, ref), out_dir / robustness)
     section, section_of = None, None
     if build is not None:
         key = _partition_digest(build.partition)
@@ -268,7 +295,7 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
                                                        SECTION_PLANES, None, "active",
                                                        scenario), out_dir / section)
     return CaseResult(scenario=scenario, runs=runs, build=build, response_png=response,
-                      section_png=section, section_of=section_of)
+                      section_png=section, section_of=section_of, robustness_png=robustness)
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,7 +305,8 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
 def metrics_table(case: CaseResult) -> tuple[list, list]:
     names = list(case.runs)
     header = ["metric"] + [CONTROLLER_LABELS.get(n, n) for n in names]
-    keys = list(METRIC_KEYS) + ["outside_partition_steps", "unsolved_steps"]
+    keys = list(METRIC_KEYS) + ["outside_partition_steps", "unsolved_steps",
+                                *ESTIMATE_METRICS]
     rows = []
     for key in keys:
         values = [case.runs[n].metrics.get(key) for n in names]
@@ -615,6 +643,13 @@ def build_document(cases: dict, cache_dir, elapsed: float) -> Document:
                  "law's fallback acted (grey) or the hard QP was infeasible (hatched red); "
                  "bands: 2 % of each controller's own peak after the last push (▼: settled); "
                  "bottom strip: the explicit MPC's region per step.")
+        if case.robustness_png:
+            doc.image(case.robustness_png, f"{name}: robustness")
+            doc.para("Robustness: solid, the true state under the scenario's noise, estimator "
+                     "and true plant; dotted, the same controllers with the true state fed back "
+                     "and the true plant equal to the model (the pushes alone); shaded red: the "
+                     "pushes. Bottom: the estimate's error in θ1 against ±1σ of its "
+                     "measurement noise.")
         if case.section_of:
             doc.para(f"Partition: the same as {case.section_of}'s (its sections are shown "
                      "there).")
