@@ -50,9 +50,10 @@ measurement:
   seed: 0                    # the same noise for every controller
   estimator: kalman          # steady-state Kalman filter on the design model
   process_noise: 1.0         # N: the force noise the filter assumes (the push is 5 N for 20
-                             # samples). 0.2 N trusts the model so much that the LQR falls
-                             # after the push; 1 N gives the smallest estimate errors of
-                             # 0.2, 0.5, 1, 2, 5 N for the angles and rates
+                             # samples). Of 0.2, 0.5, 1, 2 and 5 N, 1 and 2 N give the smallest
+                             # estimate errors (theta1 0.052 deg, its rate 3.6 deg/s, for
+                             # both); 0.2 N trusts the model so much that the LQR falls after
+                             # the push, 5 N follows the noise (theta1 rate 5.8 deg/s)
 
 controllers: [lqr, mpc, empc]
 
