@@ -76,10 +76,13 @@ def run(scenario, ctrl) -> SimulationResult:
     ctrl : object with ``evaluate(x) -> (1,)`` (and optionally ``reset()``, ``name`` and the
         counters ``unsolved``, ``outside_partition_steps``, ``infeasible_steps``)
     """
+    # (imported here: the estimator's design pulls in python-control, which a loop on the true
+    # state does not need)
+    from dipctl.estimator import measurement_noise, scenario_kalman
+
     if hasattr(ctrl, "reset"):
         ctrl.reset()
     name = getattr(ctrl, "name", type(ctrl).__name__)
-    from dipctl.estimator import measurement_noise, scenario_kalman
 
     params = scenario.true_plant_parameters()
     Ts = float(scenario.sample_time)
@@ -115,15 +118,17 @@ def run(scenario, ctrl) -> SimulationResult:
             next_event += 1
         if k == n:
             break
+        # What the controller sees: the true state, or the estimate from this sample's noisy
+        # measurement and the input applied over the last sample.
         if kalman is None:
-            xk = x[k]
+            x_seen = x[k]
         else:
             if k > 0:
                 prior = kalman.predict(x_est[k - 1], u[k - 1])
-            x_est[k] = xk = kalman.correct(prior, x[k, measured] + noise[k])
+            x_est[k] = x_seen = kalman.correct(prior, x[k, measured] + noise[k])
         before = counters()
         start = time.perf_counter()
-        uk = ctrl.evaluate(xk)
+        uk = ctrl.evaluate(x_seen)
         step_times[k] = time.perf_counter() - start
         after = counters()
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]
