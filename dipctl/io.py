@@ -28,7 +28,8 @@ def explicit_trace(law, x) -> tuple[np.ndarray, np.ndarray]:
     ----------
     law : ExplicitLaw
     x : ndarray (n, 6)
-        The states at which the controller was called (``run.x[:-1]``).
+        The states at which the controller was called (``run.controller_states``: the true
+        states, or with an estimator the estimates).
 
     Returns
     -------
@@ -67,7 +68,7 @@ def write_trajectories(path, results: dict, laws: dict | None = None) -> None:
     """
     path = Path(path)
     laws = laws or {}
-    traces = {name: explicit_trace(laws[name], r.x[:-1]) for name, r in results.items()
+    traces = {name: explicit_trace(laws[name], r.controller_states) for name, r in results.items()
               if name in laws}
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
