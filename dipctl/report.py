@@ -275,8 +275,8 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
                out_dir / response)
     robustness = None
     if is_robustness_case(scenario):
-        # The controllers again on the pushes alone (the explicit MPC's partition is the same:
-        # the design does not change; its fallback answers where the cover differs).
+        # The controllers again on the pushes alone. The QP is the same, but the explicit MPC's
+        # partition is built (cached) for this closed loop's own cover, a second build.
         nominal = nominal_variant(scenario)
         ref = {c: simulate(nominal, c, **({"cache_dir": cache_dir} if c == "empc" else {}))
                for c in scenario.controllers}
