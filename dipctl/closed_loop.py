@@ -34,6 +34,8 @@ class SimulationResult:
         Steps where the explicit law's state was in no region and its fallback acted.
     infeasible : ndarray (n,) of bool
         Steps where the hard QP was infeasible and the soft QP's input was applied.
+    setpoint : ndarray (n+1,)
+        The cart setpoint at each sample, m (``simulation.setpoints``; 0 without one).
     metrics : dict
         See :func:`dipctl.metrics.compute_metrics`; extra controller counters are merged in.
     """
@@ -46,6 +48,7 @@ class SimulationResult:
     metrics: dict = field(default_factory=dict)
     fallback: np.ndarray | None = None
     infeasible: np.ndarray | None = None
+    setpoint: np.ndarray | None = None
 
 
 def run(scenario, ctrl) -> SimulationResult:
@@ -59,8 +62,10 @@ def run(scenario, ctrl) -> SimulationResult:
     Parameters
     ----------
     scenario : Scenario
-    ctrl : object with ``evaluate(x) -> (1,)`` (and optionally ``reset()``, ``name`` and the
-        counters ``unsolved``, ``outside_partition_steps``, ``infeasible_steps``)
+    ctrl : object with ``evaluate(x, reference=r, u_prev=u) -> (1,)`` (and optionally
+        ``reset()``, ``name`` and the counters ``unsolved``, ``outside_partition_steps``,
+        ``infeasible_steps``); ``reference`` is the cart setpoint due at the sample (m),
+        ``u_prev`` the input applied over the previous sample (N; 0 at the first)
     """
     if hasattr(ctrl, "reset"):
         ctrl.reset()
@@ -73,6 +78,7 @@ def run(scenario, ctrl) -> SimulationResult:
     events = scenario.disturbance_events()
 
     t = np.arange(n + 1) * Ts
+    setpoint = scenario.setpoint_schedule(t)
     x = np.zeros((n + 1, 6))
     u = np.zeros(n)
     step_times = np.zeros(n)
@@ -93,7 +99,7 @@ def run(scenario, ctrl) -> SimulationResult:
             break
         before = counters()
         start = time.perf_counter()
-        uk = ctrl.evaluate(x[k])
+        uk = ctrl.evaluate(x[k], reference=setpoint[k], u_prev=u[k - 1] if k else 0.0)
         step_times[k] = time.perf_counter() - start
         after = counters()
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]
@@ -103,7 +109,7 @@ def run(scenario, ctrl) -> SimulationResult:
     window_start = events[-1][0] if events else 0.0
     cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)
     metrics = compute_metrics(t, x, u, step_times, window_start=window_start,
-                              cart_limits=tuple(cart_limits))
+                              cart_limits=tuple(cart_limits), setpoint=setpoint)
     # Counters of the online and explicit MPC (QP steps not solved, fallback steps, steps
     # where the hard QP was infeasible and the soft one answered).
     if hasattr(ctrl, "unsolved"):
@@ -113,4 +119,5 @@ def run(scenario, ctrl) -> SimulationResult:
     if hasattr(ctrl, "infeasible_steps"):
         metrics["infeasible_steps"] = int(ctrl.infeasible_steps)
     return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
-                            metrics=metrics, fallback=fallback, infeasible=infeasible)
+                            metrics=metrics, fallback=fallback, infeasible=infeasible,
+                            setpoint=setpoint)

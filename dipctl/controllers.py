@@ -1,8 +1,10 @@
-"""Controllers: anything with ``evaluate(x)`` mapping a state to an input.
+"""Controllers: anything with ``evaluate(x, reference=0.0, u_prev=0.0)`` -> input.
 
 A controller's ``evaluate`` takes one state of shape (6,) and returns the input of shape (1,), or a
-batch of states (n, 6) and returns (n, 1). The simulation applies the actuator's saturation (the
-scenario's input bounds) to whatever a controller returns, so every controller meets the same plant.
+batch of states (n, 6) and returns (n, 1). ``reference`` is the cart setpoint (m) and ``u_prev``
+the input applied at the previous sample (N), each a float or one per state; their defaults give
+the regulation problem. The simulation applies the actuator's saturation (the scenario's input
+bounds) to whatever a controller returns, so every controller meets the same plant.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dipctl.design import MPCProblem, lqr_design, mpc_problem, soft_problem
+from dipctl.design import MPCProblem, lqr_design, mpc_problem, parameters, soft_problem
 from dipctl.qp import QPSolver, qp_solver
 
 CONTROLLER_NAMES = ("lqr", "mpc", "empc")
@@ -29,13 +31,17 @@ def _batch(x):
 
 @dataclass(frozen=True)
 class LQRController:
-    """``u = -K x`` (unsaturated; the plant's actuator saturates it)."""
+    """``u = -K (x - r e_cart)`` (unsaturated; the plant's actuator saturates it): any cart
+    position with the links upright at rest is an equilibrium, so the LQR tracks a cart
+    setpoint r by shifting its state. It knows no rate limit (``u_prev`` is ignored)."""
 
     K: np.ndarray
     name: str = "lqr"
 
-    def evaluate(self, x) -> np.ndarray:
+    def evaluate(self, x, reference=0.0, u_prev=0.0) -> np.ndarray:
         X, single = _batch(x)
+        if np.any(np.asarray(reference) != 0):
+            X = parameters(X, reference)
         u = -X @ self.K.T
         return u[0] if single else u
 
@@ -72,27 +78,30 @@ class OnlineMPC:
     unsolved: int = 0
     solver_calls: dict = field(default_factory=dict)
 
-    def solve_u0(self, x) -> float:
-        """u0 at one state (6,): the hard QP's, else the soft QP's, else the LQR's (counted)."""
-        sol = self.solver.solve(x)
+    def solve_u0(self, theta) -> float:
+        """u0 at one parameter (n_theta,) (:meth:`MPCProblem.parameter`; the state itself
+        without setpoint or rate limit): the hard QP's, else the soft QP's, else the LQR's
+        (counted)."""
+        sol = self.solver.solve(theta)
         self.solver_calls[sol.solver] = self.solver_calls.get(sol.solver, 0) + 1
         if sol.status == "solved":
             return float(sol.z[0])
         if sol.status == "infeasible" and self.soft_solver is not None:
-            soft = self.soft_solver.solve(x)
+            soft = self.soft_solver.solve(theta)
             if soft.status == "solved":
                 self.infeasible += 1
                 return float(soft.z[0])
         self.unsolved += 1
-        return float(-(self.problem.lqr.K @ x)[0])
+        return float(-(self.problem.lqr.K @ np.asarray(theta)[:6])[0])
 
     @property
     def infeasible_steps(self) -> int:
         return self.infeasible
 
-    def evaluate(self, x) -> np.ndarray:
+    def evaluate(self, x, reference=0.0, u_prev=0.0) -> np.ndarray:
         X, single = _batch(x)
-        u = np.array([[self.solve_u0(xi)] for xi in X]).reshape(-1, 1)
+        Theta = self.problem.parameter(X, reference, u_prev)
+        u = np.array([[self.solve_u0(th)] for th in Theta]).reshape(-1, 1)
         return u[0] if single else u
 
     def reset(self) -> None:

@@ -119,14 +119,69 @@ class MPCProblem:
     n_moves: int
     lqr: LQRDesign
     model: LinearModel
+    has_setpoint: bool = False
+    has_previous_input: bool = False
+    terminal_facets: int | None = None
 
     @property
     def nz(self) -> int:
         return self.H.shape[0]
 
     @property
+    def n_theta(self) -> int:
+        """Parameter dimension: 6 (the state relative to the setpoint), + 1 with the setpoint
+        as a parameter, + 1 with the previous input."""
+        return self.F.shape[1]
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        from dipctl.plant import STATE_NAMES
+
+        return (tuple(STATE_NAMES) + ("setpoint",) * self.has_setpoint
+                + ("previous_input",) * self.has_previous_input)
+
+    def parameter(self, x, reference=0.0, u_prev=0.0) -> np.ndarray:
+        """The QP's parameter theta at state(s) x: ``[x - r e_cart, (r), (u_prev)]``.
+
+        Parameters
+        ----------
+        x : array_like (6,) or (n, 6)
+            Plant state(s), SI.
+        reference : float or array_like (n,)
+            Cart setpoint r (m).
+        u_prev : float or array_like (n,)
+            The input applied at the previous sample (N).
+
+        Returns
+        -------
+        ndarray (n_theta,) or (n, n_theta)
+        """
+        return parameters(x, reference, u_prev, self.has_setpoint, self.has_previous_input)
+
+    @property
     def n_constraints(self) -> int:
         return self.G.shape[0]
+
+
+def parameters(x, reference=0.0, u_prev=0.0, has_setpoint=False, has_previous_input=False):
+    """``[x - r e_cart, (r), (u_prev)]`` for one state (6,) or a batch (n, 6).
+
+    The cart position does not enter the linear dynamics (column 0 of A is e_cart), so the
+    state relative to the setpoint, x - r e_cart, obeys the same model and the tracking cost
+    is the regulation cost in it; r is a parameter only where a cart bound makes it matter.
+    """
+    x = np.asarray(x, float)
+    single = x.ndim == 1
+    X = np.atleast_2d(x)
+    n = X.shape[0]
+    r = np.broadcast_to(np.asarray(reference, float), (n,))
+    cols = [X - r[:, None] * np.eye(X.shape[1])[0]]
+    if has_setpoint:
+        cols.append(r[:, None])
+    if has_previous_input:
+        cols.append(np.broadcast_to(np.asarray(u_prev, float), (n,))[:, None])
+    theta = np.hstack(cols) if len(cols) > 1 else cols[0]
+    return theta[0] if single else theta
 
 
 def prediction_matrices(A, B, K, N: int, Nu: int, tail: str):
@@ -185,15 +240,24 @@ def mpc_problem(scenario, model: LinearModel | None = None) -> MPCProblem:
     mpc = scenario.mpc
     N, Nu, tail = mpc.horizon, mpc.control_horizon, mpc.tail
     Px, Pu, Qx, Qu = prediction_matrices(model.A, model.B, lqr.K, N, Nu, tail)
+    P = lqr.P if mpc.terminal_weight == "dare" else Q
+    # The parameter theta = [x - r e_cart (6), r (with a cart bound), u_prev (with a rate
+    # limit)]: extra columns of F and S after the state's (zero in F: the cost is the
+    # regulation cost of x - r e_cart; see parameters()).
+    has_r = scenario.tracks_setpoints() and mpc.cart_bounds is not None
+    has_up = mpc.input_rate_bound is not None
+    n_extra = int(has_r) + int(has_up)
 
     # Cost: sum_k (Px x + Pu U)'Q(...) + (Qx x + Qu U)'R(...) + terminal; 1/2 z'Hz => factor 2.
     H = 2.0 * (np.einsum("kia,ij,kjb->ab", Pu[:N], Q, Pu[:N])
                + np.einsum("kia,ij,kjb->ab", Qu, R, Qu)
-               + Pu[N].T @ lqr.P @ Pu[N])
+               + Pu[N].T @ P @ Pu[N])
     F = 2.0 * (np.einsum("kia,ij,kjb->ab", Pu[:N], Q, Px[:N])
                + np.einsum("kia,ij,kjb->ab", Qu, R, Qx)
-               + Pu[N].T @ lqr.P @ Px[N])
+               + Pu[N].T @ P @ Px[N])
     H = 0.5 * (H + H.T)
+    if n_extra:
+        F = np.hstack([F, np.zeros((Nu, n_extra))])
 
     rows_G, rows_W, rows_S, labels = [], [], [], []
 
@@ -203,26 +267,50 @@ def mpc_problem(scenario, model: LinearModel | None = None) -> MPCProblem:
         rows_S.append(np.asarray(s, float).ravel())
         labels.append(label)
 
+    def s_row(sx, sr=0.0, sp=0.0):
+        """The S row over theta: state part, then setpoint, then previous input."""
+        return np.r_[sx, [sr] * has_r, [sp] * has_up]
+
     u_lo, u_hi = scenario.input_bounds()
     zero_x = np.zeros(6)
     for k in range(Nu):
         e = np.eye(Nu)[k]
-        add(e, u_hi, zero_x, f"u[{k}] <= {u_hi:g}")
-        add(-e, -u_lo, zero_x, f"u[{k}] >= {u_lo:g}")
+        add(e, u_hi, s_row(zero_x), f"u[{k}] <= {u_hi:g}")
+        add(-e, -u_lo, s_row(zero_x), f"u[{k}] >= {u_lo:g}")
     if mpc.tail_input_bounds and tail == "lqr":
         for k in range(Nu, N):
-            add(Qu[k, 0], u_hi, -Qx[k, 0], f"u[{k}] <= {u_hi:g}")
-            add(-Qu[k, 0], -u_lo, Qx[k, 0], f"u[{k}] >= {u_lo:g}")
+            add(Qu[k, 0], u_hi, s_row(-Qx[k, 0]), f"u[{k}] <= {u_hi:g}")
+            add(-Qu[k, 0], -u_lo, s_row(Qx[k, 0]), f"u[{k}] >= {u_lo:g}")
     if mpc.cart_bounds is not None:
+        # cart_k = (x_k - r e_cart)[0] + r: the setpoint moves the bound's right-hand side.
         c_lo, c_hi = mpc.cart_bounds
         steps = mpc.cart_bound_steps or N
         for k in range(1, steps + 1):
-            add(Pu[k, 0], c_hi, -Px[k, 0], f"cart[{k}] <= {c_hi:g}")
-            add(-Pu[k, 0], -c_lo, Px[k, 0], f"cart[{k}] >= {c_lo:g}")
+            add(Pu[k, 0], c_hi, s_row(-Px[k, 0], -1.0), f"cart[{k}] <= {c_hi:g}")
+            add(-Pu[k, 0], -c_lo, s_row(Px[k, 0], 1.0), f"cart[{k}] >= {c_lo:g}")
+    if has_up:
+        # |u_k - u_{k-1}| <= du on the free moves; u_{-1} = u_prev, the last applied input.
+        # (Past Nu a hold tail does not move; a zero or lqr tail's steps are not bounded.)
+        du = float(mpc.input_rate_bound)
+        for k in range(Nu):
+            d = np.eye(Nu)[k] - (np.eye(Nu)[k - 1] if k else 0.0)
+            sp = 0.0 if k else 1.0
+            add(d, du, s_row(zero_x, 0.0, sp), f"u[{k}] - u[{k - 1}] <= {du:g}")
+            add(-d, du, s_row(zero_x, 0.0, -sp), f"u[{k}] - u[{k - 1}] >= {-du:g}")
+    terminal_facets = None
+    if mpc.terminal_set == "lqr_admissible":
+        from dipctl.terminal import lqr_admissible_set
+
+        tset = lqr_admissible_set(scenario, model, lqr, has_r)
+        terminal_facets = tset.n_facets
+        # C_x x_N + C_r r <= d with x_N = Px[N] x + Pu[N] U.
+        for i in range(tset.n_facets):
+            cx, cr = tset.C[i, :6], (tset.C[i, 6] if has_r else 0.0)
+            add(cx @ Pu[N], tset.d[i], s_row(-cx @ Px[N], -cr), f"terminal[{i}]")
 
     G = np.array(rows_G).reshape(-1, Nu)
     W = np.array(rows_W)
-    S = np.array(rows_S).reshape(-1, 6)
+    S = np.array(rows_S).reshape(-1, 6 + n_extra)
     c = np.zeros(Nu)
     soft = mpc.cart_bounds is not None and mpc.cart_constraint == "soft"
     if soft:
@@ -233,15 +321,23 @@ def mpc_problem(scenario, model: LinearModel | None = None) -> MPCProblem:
         G = np.hstack([G, -is_cart[:, None].astype(float)])
         G = np.vstack([G, np.r_[np.zeros(Nu), -1.0]])
         W = np.r_[W, 0.0]
-        S = np.vstack([S, zero_x])
+        S = np.vstack([S, s_row(zero_x)])
         labels.append("eps >= 0")
         H = np.block([[H, np.zeros((Nu, 1))], [np.zeros((1, Nu)), np.full((1, 1), 2.0)]])
-        F = np.vstack([F, np.zeros((1, 6))])
+        F = np.vstack([F, np.zeros((1, F.shape[1]))])
         c = np.r_[c, float(mpc.soft_penalty)]
 
     lower, upper = scenario.box_bounds()
+    if has_r:
+        lower, upper = np.r_[lower, scenario.setpoint_range()[0]], np.r_[
+            upper, scenario.setpoint_range()[1]]
+    if has_up:
+        lower, upper = np.r_[lower, scenario.previous_input_range()[0]], np.r_[
+            upper, scenario.previous_input_range()[1]]
     return MPCProblem(H=H, F=F, c=c, G=G, W=W, S=S, lower=lower, upper=upper,
-                      row_labels=tuple(labels), n_moves=Nu, lqr=lqr, model=model)
+                      row_labels=tuple(labels), n_moves=Nu, lqr=lqr, model=model,
+                      has_setpoint=has_r, has_previous_input=has_up,
+                      terminal_facets=terminal_facets)
 
 
 def soft_scenario(scenario):
@@ -281,6 +377,8 @@ def closed_loop_pole_moduli(problem: MPCProblem) -> dict:
     ``mpc_unconstrained`` (A - B K of :func:`unconstrained_mpc_gain`)."""
     A, B = problem.model.A, problem.model.B
     out = {}
-    for name, K in (("lqr", problem.lqr.K), ("mpc_unconstrained", unconstrained_mpc_gain(problem))):
+    # (the state's columns: the setpoint and previous input columns are not feedback)
+    for name, K in (("lqr", problem.lqr.K),
+                    ("mpc_unconstrained", unconstrained_mpc_gain(problem)[:, :6])):
         out[name] = sorted(np.abs(np.linalg.eigvals(A - B @ K)).tolist(), reverse=True)
     return out

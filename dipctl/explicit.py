@@ -43,7 +43,7 @@ def closed_loop_definition(scenario) -> dict:
     sample time, initial state, disturbances, duration, sub-steps, the soft penalty."""
     import dataclasses
 
-    return {
+    out = {
         "plant": {k: (v if isinstance(v, str) else float(v))
                   for k, v in dataclasses.asdict(scenario.plant_parameters()).items()},
         "sample_time": float(scenario.sample_time),
@@ -54,6 +54,11 @@ def closed_loop_definition(scenario) -> dict:
         "substeps": int(scenario.simulation.substeps),
         "soft_penalty": float(scenario.mpc.soft_penalty),
     }
+    # (only when set: a scenario without a schedule keeps the key it always had)
+    if scenario.simulation.setpoints:
+        out["setpoints"] = [[float(sp.time), float(sp.cart)]
+                            for sp in scenario.simulation.setpoints]
+    return out
 
 
 def box_warnings(scenario) -> list[str]:
@@ -87,7 +92,8 @@ COVER_MAX_STEPS = 20_000
 
 
 def closed_loop_cover(scenario):
-    """The states of the scenario's closed loop under the online MPC, (n, 6): the partition
+    """The parameters (states, with the setpoint and previous input where the law has them)
+    of the scenario's closed loop under the online MPC, (n, n_theta): the partition
     keeps a region for each one in its box however thin (:func:`dipctl.mpqp.solve_mpqp`'s
     ``cover``), so that the explicit MPC's own closed loop never needs its fallback. With the
     exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states."""
@@ -100,7 +106,18 @@ def closed_loop_cover(scenario):
     if scenario.simulation.duration > limit:
         scenario = scenario.model_copy(update={"simulation": scenario.simulation.model_copy(
             update={"duration": limit})})
-    return run(scenario, online_mpc(scenario)).x[:-1]
+    ctrl = online_mpc(scenario)
+    return loop_parameters(ctrl.problem, run(scenario, ctrl))
+
+
+def loop_parameters(problem, result):
+    """The QP parameter at each control step of a closed-loop run, (n, n_theta): the state,
+    the setpoint then in force and the input applied one step before (0 before the first)."""
+    n = result.u.size
+    reference = (np.zeros(n) if getattr(result, "setpoint", None) is None
+                 else result.setpoint[:n])
+    u_prev = np.r_[0.0, result.u[:-1]] if n else np.zeros(0)
+    return problem.parameter(result.x[:n], reference, u_prev).reshape(n, -1)
 
 
 @dataclass(frozen=True)
@@ -267,6 +284,7 @@ class ExplicitMPC:
             self.online.reset()
 
     def _fallback(self, x):
+        """The fallback's input at one parameter x (n_theta,)."""
         if self.fallback == "mpc":
             if self.online is None:
                 self.online = online_fallback(self.law.problem, None)
@@ -281,9 +299,21 @@ class ExplicitMPC:
             i = self.law.fast.nearest(x)
             if i >= 0:  # (-1: an empty partition)
                 return (p.law_F[i] @ x + p.law_g[i])[:1]
-        return -(self.law.problem.lqr.K @ x)
+        return -(self.law.problem.lqr.K @ x[:6])
 
-    def evaluate(self, x):
+    def evaluate(self, x, reference=0.0, u_prev=0.0):
+        """u0 at state(s) x (6,) or (n, 6), cart setpoint ``reference`` (m) and previous input
+        ``u_prev`` (N) (floats or one per state): the law at the QP's parameter
+        (:meth:`~dipctl.design.MPCProblem.parameter`), the fallback outside the partition."""
+        problem = self.law.problem
+        if problem.has_setpoint or problem.has_previous_input or np.any(
+                np.asarray(reference) != 0):
+            x = problem.parameter(x, reference, u_prev)
+        return self.evaluate_parameter(x)
+
+    def evaluate_parameter(self, x):
+        """u0 at the QP's parameter(s) theta (n_theta,) or (n, n_theta) (the state itself for
+        the regulation problem)."""
         if type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64:
             # The closed loop's path: one state, no conversions (a few µs in all).
             u = self.law.fast.u0(x if x.flags.c_contiguous else np.ascontiguousarray(x))
@@ -293,7 +323,7 @@ class ExplicitMPC:
             return self._fallback(x)
         x = np.asarray(x, float)
         if x.ndim == 1:
-            return self.evaluate(np.ascontiguousarray(x))
+            return self.evaluate_parameter(np.ascontiguousarray(x))
         u = self.law.evaluate(x)
         bad = np.isnan(u[:, 0])
         if bad.any():

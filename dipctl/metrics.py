@@ -20,6 +20,7 @@ METRIC_KEYS = (
     "cart_peak_m", "cart_overshoot_m", "theta1_peak_deg", "theta2_peak_deg",
     "cart_settling_s", "theta1_settling_s", "theta2_settling_s", "u_peak",
     "cart_limit_held", "stabilized", "step_time_mean_us", "step_time_max_us",
+    "cart_final_error_m", "cart_rms_error_m", "du_peak",
 )
 #: Metrics that depend on the machine's speed, not on the numbers (they vary run to run).
 TIMING_METRICS = ("step_time_mean_us", "step_time_max_us")
@@ -65,7 +66,7 @@ def cart_peak_and_overshoot(cart):
 
 
 def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
-                    cart_limits=(-0.5, 0.5)) -> dict:
+                    cart_limits=(-0.5, 0.5), setpoint=None) -> dict:
     """The metrics of a run (see the README for each key's definition).
 
     Parameters
@@ -82,6 +83,11 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         Peaks, overshoot and settling are taken over t >= window_start (the last disturbance).
     cart_limits : (float, float)
         The track, m; ``cart_limit_held`` checks it over the whole run.
+    setpoint : ndarray (n+1,), optional
+        The cart setpoint at each sample, m (default 0): ``cart_final_error_m`` is
+        |cart - setpoint| at the last sample, ``cart_rms_error_m`` its RMS over every sample.
+        ``du_peak`` is the largest |u_k - u_(k-1)| applied, N per step, with u_(-1) = 0 (the
+        plant at rest before the run).
     """
     t = np.asarray(t, float)
     x = np.asarray(x, float)
@@ -94,6 +100,9 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
     finite_end = bool(np.all(np.isfinite(x[-1])))
     fallen = bool(np.any(~np.isfinite(x[:, 1:3])) or np.any(np.abs(x[:, 1:3]) > FALLEN_RAD))
     lo, hi = cart_limits
+    r = np.zeros(t.size) if setpoint is None else np.asarray(setpoint, float).reshape(-1)
+    cart_error = x[:, 0] - r
+    du = np.abs(np.diff(np.r_[0.0, u]))
     return {
         "cart_peak_m": peak,
         "cart_overshoot_m": overshoot,
@@ -107,6 +116,9 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         "stabilized": bool(finite_end and not fallen and np.all(np.abs(x[-1]) < STABLE_TOL)),
         "step_time_mean_us": float(st.mean()) if st.size else None,
         "step_time_max_us": float(st.max()) if st.size else None,
+        "cart_final_error_m": float(abs(cart_error[-1])),
+        "cart_rms_error_m": float(np.sqrt(np.mean(cart_error ** 2))),
+        "du_peak": float(du.max(initial=0.0)),
     }
 
 

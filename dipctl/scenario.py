@@ -770,6 +770,17 @@ class MPC(_Model):
     soft_penalty: _between(0.0, 1e12, open_low=True) = Field(
         1.0e4, description="exact-penalty weight of the slack of a soft cart bound, > 0, <= 1e12"
     )
+    input_rate_bound: _between(0.0, 1e6, open_low=True) | None = Field(
+        None, description="null, or du_max (N per step): |u_k - u_(k-1)| <= du_max on the Nu "
+        "free moves, u_(-1) the input applied at the previous sample (0 before the first)"
+    )
+    terminal_weight: Literal["dare", "q"] = Field(
+        "dare", description="terminal weight P: the DARE solution (the LQR's cost-to-go), or Q"
+    )
+    terminal_set: Literal["none", "lqr_admissible"] = Field(
+        "none", description="none, or x_N in the maximal output-admissible set of the LQR "
+        "closed loop under the input (and cart) bounds (Gilbert and Tan 1991)"
+    )
 
     @field_validator("control_horizon")
     @classmethod
@@ -846,13 +857,29 @@ class Box(_Model):
     theta2_deg: BoxInterval | None = Field(None, description="theta2 in degrees")
     theta1_rate_deg: BoxInterval | None = Field(None, description="theta1 rate in deg/s")
     theta2_rate_deg: BoxInterval | None = Field(None, description="theta2 rate in deg/s")
+    setpoint: Interval | None = Field(
+        None, description="[lo, hi] cart setpoints (m) the partition serves, when the setpoint "
+        "is a parameter of the law (setpoints and a cart bound); default the cart bound range")
+    previous_input: Interval | None = Field(
+        None, description="[lo, hi] previous inputs (N) the partition serves, when the previous "
+        "input is a parameter (input_rate_bound); default the input bounds")
+
+    #: Fields that are not state components (parameters of the law besides the state).
+    PARAMETER_KEYS: ClassVar[tuple[str, ...]] = ("setpoint", "previous_input")
 
     @model_validator(mode="after")
     def _check_box(self):
         problems = _degree_conflicts(self)
+        for key in self.PARAMETER_KEYS:
+            interval = getattr(self, key)
+            if interval is not None and not max(abs(interval[0]), abs(interval[1])) <= 1e6:
+                problems.append(((key,), f"must be within ±1e6, got {list(interval)}"))
+            elif interval is not None and not interval[0] < interval[1]:
+                problems.append(((key,), f"lower {interval[0]:g} must be < upper "
+                                 f"{interval[1]:g}"))
         for key in type(self).model_fields:
             interval = getattr(self, key)
-            if interval is None:
+            if interval is None or key in self.PARAMETER_KEYS:
                 continue
             lower, upper = interval
             scale = math.radians(1.0) if key in DEGREE_KEYS else 1.0
@@ -875,7 +902,7 @@ class Box(_Model):
         upper = np.array([DEFAULT_BOX[name] for name in STATE_NAMES])
         for key in type(self).model_fields:
             interval = getattr(self, key)
-            if interval is None:
+            if interval is None or key in self.PARAMETER_KEYS:
                 continue
             if key in DEGREE_KEYS:
                 index = _STATE_INDEX[DEGREE_KEYS[key]]
@@ -920,6 +947,13 @@ class Disturbance(_Model):
         return self
 
 
+class Setpoint(_Model):
+    """From ``time`` on, the cart setpoint is ``cart`` (until the next entry)."""
+
+    time: NonNegativeReal = Field(description="when (s), 0 <= time <= simulation.duration")
+    cart: Position = Field(description="cart setpoint (m), within ±1000")
+
+
 class Simulation(_Model):
     """The closed loop on the nonlinear plant."""
 
@@ -933,6 +967,9 @@ class Simulation(_Model):
     )
     disturbances: tuple[Disturbance, ...] = Field(
         (), description="state resets during the run (values as for initial_state)")
+    setpoints: tuple[Setpoint, ...] = Field(
+        (), description="cart setpoint schedule: from each entry's time on, the cart is "
+        "driven to its position; 0 m before the first entry")
 
     @field_validator("disturbances")
     @classmethod
@@ -945,6 +982,20 @@ class Simulation(_Model):
             for i, d in enumerate(value)
             if d.time > duration
         ]
+        if problems:
+            _fail(problems)
+        return value
+
+    @field_validator("setpoints")
+    @classmethod
+    def _check_setpoints(cls, value, info: ValidationInfo):
+        duration = info.data.get("duration")
+        problems = [((i, "time"), f"must be > the previous entry's time ({value[i - 1].time:g} "
+                     f"s), got {sp.time:g}")
+                    for i, sp in enumerate(value) if i and not sp.time > value[i - 1].time]
+        if duration is not None:
+            problems += [((i, "time"), f"must be <= simulation.duration ({duration:g} s), got "
+                          f"{sp.time:g}") for i, sp in enumerate(value) if sp.time > duration]
         if problems:
             _fail(problems)
         return value
@@ -1110,6 +1161,8 @@ class Scenario(_Model):
         if mpc.cart_bounds is not None:
             rows += 2 * (mpc.cart_bound_steps or mpc.horizon)
             rows += mpc.cart_constraint == "soft"
+        if mpc.input_rate_bound is not None:
+            rows += 2 * mpc.control_horizon
         return rows
 
     def unstable_eigenvalue(self) -> float:
@@ -1169,6 +1222,30 @@ class Scenario(_Model):
     def box_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper corners of the partition's state box, SI/radians, shape (6,) each."""
         return self.regions.box.bounds()
+
+    def setpoint_schedule(self, t) -> np.ndarray:
+        """The cart setpoint (m) at times ``t`` (s), shape of ``t``: the last entry of
+        ``simulation.setpoints`` due by then (1e-9 s early counts, as for disturbances), 0
+        before the first."""
+        t = np.asarray(t, float)
+        out = np.zeros(t.shape)
+        for sp in self.simulation.setpoints:
+            out[t >= sp.time - 1e-9] = sp.cart
+        return out
+
+    def tracks_setpoints(self) -> bool:
+        """Whether the scenario has a setpoint schedule (a nonzero setpoint at some time)."""
+        return any(sp.cart != 0 for sp in self.simulation.setpoints)
+
+    def setpoint_range(self) -> tuple[float, float]:
+        """``regions.box.setpoint``, default the cart bound range (m)."""
+        box = self.regions.box.setpoint or self.mpc.cart_bounds
+        return float(box[0]), float(box[1])
+
+    def previous_input_range(self) -> tuple[float, float]:
+        """``regions.box.previous_input``, default the input bounds (N)."""
+        box = self.regions.box.previous_input or self.mpc.input_bounds
+        return float(box[0]), float(box[1])
 
     def input_bounds(self) -> tuple[float, float]:
         """``(lower, upper)`` input bounds in N."""

@@ -229,8 +229,9 @@ class _BatchLQR:
         self.KT = np.asarray(K, float).reshape(1, -1).T  # (6, 1)
         self.outside = 0
 
-    def __call__(self, X):
-        return -(X @ self.KT)[:, 0]
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        # u = -K (x - r e_cart): the LQR tracks the cart setpoint by shifting its state
+        return -((X - np.asarray(reference)[..., None] * np.eye(X.shape[1])[0]) @ self.KT)[:, 0]
 
 
 class _BatchEMPC:
@@ -249,13 +250,14 @@ class _BatchEMPC:
     def reset(self, n):
         self.outside = np.zeros(n, dtype=np.int64)
 
-    def __call__(self, X):
-        u = self.law.u0_batch(X)
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        X = self.ctrl.law.problem.parameter(X, reference, u_prev)  # (the law's theta)
+        u = self.law.u0_batch(np.ascontiguousarray(X))
         bad = np.isnan(u)
         if bad.any():
             self.outside += bad
             if self.ctrl.fallback == "lqr":
-                u[bad] = -(X[bad] @ self.KT)[:, 0]
+                u[bad] = -(X[bad, :6] @ self.KT)[:, 0]
             else:  # soft / nearest / mpc: the controller's own fallback, one state at a time
                 for i in np.flatnonzero(bad):
                     u[i] = float(np.asarray(self.ctrl._fallback(X[i])).reshape(-1)[0])
@@ -268,8 +270,8 @@ class _BatchMPC:
 
         self.ctrl = online_mpc(scenario)
 
-    def __call__(self, X):
-        return self.ctrl.evaluate(X)[:, 0]
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        return self.ctrl.evaluate(X, reference, u_prev)[:, 0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,6 +290,8 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
     window_start = events[-1][0] if events else 0.0
     lo, hi = scenario.mpc.cart_bounds or (-0.5, 0.5)
     t = np.arange(n_steps + 1) * Ts
+    setpoint = scenario.setpoint_schedule(t)
+    u_prev = np.zeros(n)
     x = np.array(X0, float)
     peaks = {k: np.zeros(n) for k in ("cart", "th1", "th2", "u")}
     fallen = np.zeros(n, dtype=bool)
@@ -313,7 +317,8 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
             held &= (x[:, 0] >= lo) & (x[:, 0] <= hi)
             if k == n_steps:
                 break
-            u = np.clip(ctrl(x), u_lo, u_hi)
+            u = np.clip(ctrl(x, setpoint[k], u_prev), u_lo, u_hi)
+            u_prev = u
             if keep:
                 us[k] = u
             if in_window:

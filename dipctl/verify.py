@@ -2,10 +2,13 @@
 
 The states (:func:`verification_states`): every region's Chebyshev centre, ``samples`` uniform
 states in the box (seeded), and, from :func:`verify_scenario`, every closed-loop state of the
-scenario's controllers (past the box too: that is where the fallback acts). At each state the
-reference is the QP solved exactly (:meth:`dipctl.qp.QPSolver.solve`: daqp's active set, its KKT
-system re-solved with ``F x``, ``W + S x`` and the refinement residuals in extended precision;
-a double-precision solve alone is off by ~5e-7 in u0 on these problems, cond(H) ≈ 5e9).
+scenario's controllers (past the box too: that is where the fallback acts). A "state" is the QP's
+parameter: with a cart setpoint as a parameter (setpoints and a cart bound) or an input-rate
+limit, the setpoint and the previous input are sampled in their box ranges like the state. At
+each state the reference is the QP solved exactly (:meth:`dipctl.qp.QPSolver.solve`: daqp's
+active set, its KKT system re-solved with ``F x``, ``W + S x`` and the refinement residuals in
+extended precision; a double-precision solve alone is off by ~5e-7 in u0 on these problems,
+cond(H) ≈ 5e9).
 
 A check fails (``ok`` false, ``dipctl verify`` exits 3) when
 
@@ -145,6 +148,9 @@ def verify_law(partition, problem, samples: int = DEFAULT_SAMPLES, seed: int = 0
     soft_solver = None if soft is None else qp_solver(soft)
     gate_soft = soft_solver is not None and controller.fallback == "mpc"
     nm = problem.n_moves
+    # The states X are the QP's parameters (with the setpoint and the previous input where the
+    # law has them): an ExplicitMPC takes them as they are.
+    evaluate = getattr(controller, "evaluate_parameter", controller.evaluate)
     controller.reset()
     f = {"max_du": 0.0, "max_dz": 0.0, "controller_max_du": 0.0, "fallback_max_du": 0.0,
          "infeasible_max_du": 0.0, "kkt": 0.0}
@@ -163,7 +169,7 @@ def verify_law(partition, problem, samples: int = DEFAULT_SAMPLES, seed: int = 0
         sol = solver.solve(x)
         solvers[sol.solver] = solvers.get(sol.solver, 0) + 1
         before = controller.outside_partition_steps
-        u_ctrl = float(np.asarray(controller.evaluate(x)).reshape(-1)[0])
+        u_ctrl = float(np.asarray(evaluate(x)).reshape(-1)[0])
         if input_bounds is not None:
             u_ctrl = min(max(u_ctrl, input_bounds[0]), input_bounds[1])  # (NaN stays NaN)
         used_fallback = controller.outside_partition_steps > before
@@ -263,16 +269,21 @@ def verify_law(partition, problem, samples: int = DEFAULT_SAMPLES, seed: int = 0
     }
 
 
-def closed_loop_states(scenario, empc=None, cache_dir=None):
-    """Every state the scenario's controllers visit in its closed loop: (k, 6)."""
+def closed_loop_states(scenario, empc=None, cache_dir=None, problem=None):
+    """Every state the scenario's controllers visit in its closed loop, as the QP's parameter
+    (:func:`dipctl.explicit.loop_parameters`: with the setpoint and the previous input of each
+    step where the law has them): (k, n_theta)."""
+    from dipctl.design import mpc_problem
+    from dipctl.explicit import loop_parameters
     from dipctl.simulation import simulate
 
+    problem = problem if problem is not None else mpc_problem(scenario)
     out = []
     for name in scenario.controllers:
         ctrl = empc if name == "empc" and empc is not None else name
         kwargs = {"cache_dir": cache_dir} if ctrl == "empc" else {}
-        out.append(simulate(scenario, ctrl, **kwargs).x[:-1])
-    return np.vstack(out) if out else np.zeros((0, 6))
+        out.append(loop_parameters(problem, simulate(scenario, ctrl, **kwargs)))
+    return np.vstack(out) if out else np.zeros((0, problem.n_theta))
 
 
 def verify_scenario(scenario, cache_dir=None, samples: int = DEFAULT_SAMPLES, seed: int = 0,
@@ -286,7 +297,7 @@ def verify_scenario(scenario, cache_dir=None, samples: int = DEFAULT_SAMPLES, se
 
     res = build_partition(scenario, cache_dir, progress=build_progress, on_wait=on_wait)
     ctrl = controller_from_build(scenario, res, cache_dir)
-    loop = closed_loop_states(scenario, empc=ctrl, cache_dir=cache_dir)
+    loop = closed_loop_states(scenario, empc=ctrl, cache_dir=cache_dir, problem=res.problem)
     report = verify_law(res.partition, res.problem, samples=samples, seed=seed, du_tol=du_tol,
                         progress=progress, controller=ctrl, extra_states=loop,
                         soft=soft_problem(scenario, res.problem.model),

@@ -27,7 +27,7 @@ class Constant:
         self.value = value
         self.calls = 0
 
-    def evaluate(self, x):
+    def evaluate(self, x, **_):
         assert np.shape(x) == (6,)
         self.calls += 1
         return np.array([self.value])
@@ -83,7 +83,7 @@ def test_custom_controller_object_is_used():
     class Half:
         name = "half-lqr"
 
-        def evaluate(self, x):
+        def evaluate(self, x, **_):
             return -0.5 * (K @ x)
 
     r = dipctl.simulate(sc, Half())

@@ -51,6 +51,9 @@ mpc:                         # section 5
   cart_bound_steps: null     # (all predicted steps if cart_bounds were given)
   cart_constraint: hard      # hard: the law is defined only where the QP is feasible
   soft_penalty: 1.0e4        # (unused without a soft cart bound)
+  input_rate_bound: null     # |u_k - u_(k-1)| <= this (N per step); null: none
+  terminal_weight: dare      # x_N'P x_N, P from the DARE (the study's); or q
+  terminal_set: none         # no terminal constraint (or lqr_admissible)
 
 regions:                     # explicit partition (the study reports 19 regions)
   box:                       # b means [-b, b]
@@ -74,6 +77,7 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
     - time: 0.5              # s
       set:
         cart: 0.1            # m (the caption of Fig. 7 says 0.01 m; its text says 0.1 m)
+  setpoints: []              # cart setpoints ({time, cart}); 0 m throughout
 
 # The explicit law of this problem (306 constraint rows, about 1,680 regions) takes about a
 # minute to build on two cores; it is cached in regions_cache/ after the first run.

@@ -48,6 +48,9 @@ mpc:                         # section 5
   cart_bound_steps: null     # (all predicted steps if cart_bounds were given)
   cart_constraint: hard      # (unused without cart_bounds)
   soft_penalty: 1.0e4        # (unused without a soft cart bound)
+  input_rate_bound: null     # |u_k - u_(k-1)| <= this (N per step); null: none
+  terminal_weight: dare      # x_N'P x_N, P from the DARE (the study's); or q
+  terminal_set: none         # no terminal constraint (or lqr_admissible)
 
 regions:                     # explicit partition (the study reports 19 regions)
   box:                       # b means [-b, b]
@@ -72,6 +75,7 @@ simulation:                  # section 6: RK4 on the nonlinear plant, T = 10 s
     theta1_deg: -3           # deg
     theta2_deg: 4            # deg
   disturbances: []           # none in this case
+  setpoints: []              # cart setpoints ({time, cart}); 0 m throughout
 
 controllers: [lqr, mpc, empc]   # LQR, the online MPC and the explicit MPC (the study compares LQR and eMPC)
 
