@@ -370,6 +370,10 @@ def _build_doc(sc, res) -> dict:
         "box": {"lower": part.lower.tolist(), "upper": part.upper.tolist()},
         "tolerance": float(part.tol),
         "constraints": int(res.problem.n_constraints),
+        # theta: the state (relative to the setpoint), then the setpoint and the previous
+        # input where they are parameters of the law
+        "parameters": list(res.problem.parameter_names),
+        "terminal_facets": res.problem.terminal_facets,
         "lps": int(part.stats.get("lps", 0)),
         "qps": int(part.stats.get("qps", 0)),
         "build_seconds": build_seconds,
@@ -416,6 +420,9 @@ def build_regions(
             ("state box", box),
             ("thinness tolerance (scaled box)", f"{doc['tolerance']:g}"),
             ("constraints", str(doc["constraints"])),
+            ("parameters", ", ".join(doc["parameters"])),
+            ("terminal set facets", "—" if doc["terminal_facets"] is None
+             else str(doc["terminal_facets"])),
             ("LPs / QPs solved", f"{doc['lps']} / {doc['qps']}"),
             ("build time (s)", fmt(doc["build_seconds"])),
             ("coverage of the feasible box (sampled)", "—" if doc["coverage"] is None

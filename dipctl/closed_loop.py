@@ -118,6 +118,8 @@ def run(scenario, ctrl) -> SimulationResult:
         metrics["outside_partition_steps"] = int(ctrl.outside_partition_steps)
     if hasattr(ctrl, "infeasible_steps"):
         metrics["infeasible_steps"] = int(ctrl.infeasible_steps)
+    if getattr(ctrl, "terminal_facets", None) is not None:  # (mpc.terminal_set)
+        metrics["terminal_facets"] = int(ctrl.terminal_facets)
     return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
                             metrics=metrics, fallback=fallback, infeasible=infeasible,
                             setpoint=setpoint)

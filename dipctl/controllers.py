@@ -98,6 +98,11 @@ class OnlineMPC:
     def infeasible_steps(self) -> int:
         return self.infeasible
 
+    @property
+    def terminal_facets(self) -> int | None:
+        """Facets of the QP's terminal set (``mpc.terminal_set``), None without one."""
+        return self.problem.terminal_facets
+
     def evaluate(self, x, reference=0.0, u_prev=0.0) -> np.ndarray:
         X, single = _batch(x)
         Theta = self.problem.parameter(X, reference, u_prev)

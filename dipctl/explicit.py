@@ -278,6 +278,11 @@ class ExplicitMPC:
         """Fallback steps where the hard QP was infeasible (known with ``fallback="mpc"``)."""
         return 0 if self.online is None else int(self.online.infeasible)
 
+    @property
+    def terminal_facets(self) -> int | None:
+        """Facets of the QP's terminal set (``mpc.terminal_set``), None without one."""
+        return self.law.problem.terminal_facets
+
     def reset(self) -> None:
         self.outside_partition_steps = 0
         if self.online is not None:

@@ -54,13 +54,18 @@ class TerminalSet:
         return inside[0] if np.ndim(z) == 1 else inside
 
 
+#: Bound on every coordinate in the LPs: HiGHS can report an unbounded LP as infeasible, so the
+#: LPs are kept bounded; a maximum at this bound means "unbounded" (never redundant).
+LP_BOX = 1e6
+
+
 def _lp_max(c, A, b):
-    """max c'z s.t. A z <= b: (value, status) with value inf when unbounded."""
-    res = linprog(-c, A_ub=A, b_ub=b, bounds=[(None, None)] * c.size, method="highs")
-    if res.status == 3:
-        return np.inf, res.status
+    """max c'z s.t. A z <= b, |z_i| <= LP_BOX: (value, status); inf when it reaches the box."""
+    res = linprog(-c, A_ub=A, b_ub=b, bounds=[(-LP_BOX, LP_BOX)] * c.size, method="highs")
     if res.status != 0:
         raise ValueError(f"terminal set LP failed: {res.message}")
+    if np.abs(res.x).max(initial=0.0) >= 0.5 * LP_BOX:
+        return np.inf, 3
     return -res.fun, res.status
 
 
@@ -72,7 +77,25 @@ def _normalise(C, d):
     return C[keep] / norm[keep, None], d[keep] / norm[keep]
 
 
+#: Sets already computed, by the bytes of (Phi, C, d, max_steps): a scenario's QP is built
+#: several times per run (online, explicit, soft, verify) and at the study's 5 ms sample time
+#: one set costs ~20 s of LPs. A pure function's memo (the inputs fix the answer).
+_MEMO: dict = {}
+_MEMO_SIZE = 16
+
+
 def maximal_admissible_set(Phi, C, d, max_steps: int = 5000) -> TerminalSet:
+    """``O_inf`` of ``z+ = Φ z`` under ``C z <= d`` (memoised; see :func:`_maximal_set`)."""
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (Phi, C, d)]
+    key = (tuple(a.shape for a in arrays), b"".join(a.tobytes() for a in arrays), max_steps)
+    if key not in _MEMO:
+        if len(_MEMO) >= _MEMO_SIZE:
+            _MEMO.pop(next(iter(_MEMO)))
+        _MEMO[key] = _maximal_set(*arrays, max_steps=max_steps)
+    return _MEMO[key]
+
+
+def _maximal_set(Phi, C, d, max_steps: int = 5000) -> TerminalSet:
     """``O_inf`` of ``z+ = Φ z`` under ``C z <= d`` (Gilbert and Tan's algorithm 3.2).
 
     Parameters
