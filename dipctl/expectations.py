@@ -10,7 +10,7 @@ A scenario may list expectations, each a comparison of two operands::
 
 Grammar (a small tokenizer and parser; nothing is evaluated as Python)::
 
-    expectation := operand OP operand
+    expectation := operand OP operand [ "within" NUMBER ]      ("within" only with "==")
     operand     := CONTROLLER "." METRIC | NUMBER | "true" | "false"
     OP          := "<" | "<=" | "==" | ">=" | ">"
     CONTROLLER  := "lqr" | "mpc" | "empc" | "verify"
@@ -136,6 +136,7 @@ class Expectation:
     op: str
     right: Operand
     text: str
+    within: float | None = None  # ``a == b within t``: |a - b| <= t
 
     def metrics(self) -> list[Metric]:
         """The metric operands, left first."""
@@ -146,7 +147,8 @@ class Expectation:
         return any(m.is_timing for m in self.metrics())
 
     def __str__(self) -> str:
-        return f"{self.left} {self.op} {self.right}"
+        tail = "" if self.within is None else f" within {self.within:g}"
+        return f"{self.left} {self.op} {self.right}{tail}"
 
 
 _NUMBER = re.compile(r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?(?![\w.])")
@@ -238,12 +240,19 @@ def parse_expectation(text: str) -> Expectation:
     if i > 1:
         raise ExpectationSyntaxError(
             f"unexpected {tokens[1][1]!r} after the left operand {tokens[0][1]!r}")
+    within = None
+    if (len(tokens) == 5 and tokens[3] == ("name", "within") and tokens[4][0] == "number"
+            and tokens[1][1] == "=="):
+        within = float(tokens[4][1])
+        if not (math.isfinite(within) and within >= 0):
+            raise ExpectationSyntaxError(f"'within {tokens[4][1]}' must be a number >= 0")
+        tokens = tokens[:3]
     if len(tokens) > 3:
         raise ExpectationSyntaxError(f"unexpected trailing {' '.join(v for _, v in tokens[3:])!r}"
-                                     " after the right operand")
+                                     " after the right operand ('within TOL' follows '==' only)")
     left = _operand(*tokens[0])
     right = _operand(*tokens[2])
-    return Expectation(left, tokens[1][1], right, " ".join(text.split()))
+    return Expectation(left, tokens[1][1], right, " ".join(text.split()), within)
 
 
 def _known_metrics(controller: str) -> tuple[str, ...]:
@@ -294,6 +303,8 @@ def check_expectation(text: str, controllers) -> Expectation:
             "compares a boolean with a number")
     if left_bool and exp.op != "==":
         raise ExpectationSyntaxError(f"booleans compare only with '==', not {exp.op!r}")
+    if left_bool and exp.within is not None:
+        raise ExpectationSyntaxError("'within' compares numbers, not booleans")
     return exp
 
 
@@ -402,7 +413,8 @@ def evaluate(exp: Expectation, results: dict[str, dict], verify: dict | None = N
         message = (f"{exp.text}: failed: {what} {'was' if len(undefined) == 1 else 'were'} "
                    "undefined (null)" + timing)
         return ExpectationResult(exp, False, left, right, message, line)
-    ok = bool(_COMPARE[exp.op](left, right))
+    ok = bool(_COMPARE[exp.op](left, right) if exp.within is None
+              else abs(left - right) <= exp.within)
     a, b = format_value(left), format_value(right)
     if a == b and left != right:
         a, b = repr(left), repr(right)
@@ -411,5 +423,6 @@ def evaluate(exp: Expectation, results: dict[str, dict], verify: dict | None = N
     if ok:
         message = f"{exp.text}: ok: {shown} {exp.op} {shown_right}" + timing
     else:
-        message = f"{exp.text}: failed: {shown} {_NEGATION[exp.op]} {shown_right}" + timing
+        message = f"{exp.text}: failed: {shown} {_NEGATION[exp.op]} {shown_right}" + (
+            "" if exp.within is None else f" within {exp.within:g}") + timing
     return ExpectationResult(exp, ok, left, right, message, line)

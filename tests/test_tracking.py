@@ -255,3 +255,16 @@ def test_schema_rejects_bad_tracking_fields():
         with pytest.raises(ScenarioError) as err:
             small(**changes)
         assert "small.yaml:" in str(err.value) and where in str(err.value), str(err.value)
+
+
+def test_expectation_equal_within_a_tolerance():
+    from dipctl.expectations import ExpectationSyntaxError, check_expectation, evaluate
+
+    exp = check_expectation("empc.cart_peak_m == mpc.cart_peak_m within 1e-6", ("mpc", "empc"))
+    near = {"mpc": {"cart_peak_m": 0.3}, "empc": {"cart_peak_m": 0.3 + 9e-7}}
+    far = {"mpc": {"cart_peak_m": 0.3}, "empc": {"cart_peak_m": 0.3 + 2e-6}}
+    assert evaluate(exp, near).ok and not evaluate(exp, far).ok
+    for bad in ("empc.cart_peak_m <= mpc.cart_peak_m within 1e-6",
+                "empc.stabilized == true within 1", "empc.u_peak == 1 within"):
+        with pytest.raises(ExpectationSyntaxError):
+            check_expectation(bad, ("mpc", "empc"))

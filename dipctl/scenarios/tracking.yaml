@@ -93,3 +93,4 @@ expectations:
   - mpc.cart_limit_held == true
   - mpc.unsolved_steps == 0
   - empc.stabilized == true
+  - empc.cart_peak_m == mpc.cart_peak_m within 1e-6   # m: the explicit law is the online QP's
