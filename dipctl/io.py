@@ -27,8 +27,9 @@ def explicit_trace(law, x) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     law : ExplicitLaw
-    x : ndarray (n, 6)
-        The states at which the controller was called (``run.x[:-1]``).
+    x : ndarray (n, n_theta)
+        The law's parameters at which the controller was called
+        (:func:`dipctl.explicit.loop_parameters`; ``run.x[:-1]`` for the regulation problem).
 
     Returns
     -------
@@ -67,8 +68,11 @@ def write_trajectories(path, results: dict, laws: dict | None = None) -> None:
     """
     path = Path(path)
     laws = laws or {}
-    traces = {name: explicit_trace(laws[name], r.x[:-1]) for name, r in results.items()
-              if name in laws}
+    from dipctl.explicit import loop_parameters
+
+    # (the law's parameter: the state, with the setpoint and previous input where it has them)
+    traces = {name: explicit_trace(laws[name], loop_parameters(laws[name].problem, r))
+              for name, r in results.items() if name in laws}
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         if path.suffix.lower() == ".csv":

@@ -42,10 +42,12 @@ OTHER_FILL = "#DDDDDD"
 EDGE_COLOUR = "#CC3311"  # Tol vibrant red: the feasible set's edge
 AXIS_LABELS = ("cart (m)", "θ1 (deg)", "θ2 (deg)", "cart velocity (m/s)", "θ̇1 (deg/s)",
                "θ̇2 (deg/s)")
-SHORT_NAMES = ("cart", "θ1", "θ2", "ẋ", "θ̇1", "θ̇2")
-SHORT_UNITS = (" m", "°", "°", " m/s", "°/s", "°/s")
-#: Display factor per state component (angles in degrees).
-DISPLAY = (1.0, 180 / math.pi, 180 / math.pi, 1.0, 180 / math.pi, 180 / math.pi)
+#: Per parameter component: the six states, then the setpoint and the previous input (when the
+#: law has them; with a setpoint the state components are relative to it).
+SHORT_NAMES = ("cart", "θ1", "θ2", "ẋ", "θ̇1", "θ̇2", "r", "u_prev")
+SHORT_UNITS = (" m", "°", "°", " m/s", "°/s", "°/s", " m", " N")
+#: Display factor per component (angles in degrees).
+DISPLAY = (1.0, 180 / math.pi, 180 / math.pi, 1.0, 180 / math.pi, 180 / math.pi, 1.0, 1.0)
 SETTLING_FRACTION = 0.02
 SLACK_LABELS = {"eps >= 0": "slack 0"}
 
@@ -492,17 +494,70 @@ def sweep_figure(doc: dict):
 def scenario_response_figure(scenario, runs: dict, law=None, marks=(), title: str | None = None):
     """:func:`response_figure` with the scenario's bounds, disturbances and (given the
     explicit law) the explicit MPC's region per step."""
+    from dipctl.explicit import loop_parameters
     from dipctl.io import explicit_trace
 
     events = [t for t, _ in scenario.disturbance_events()]
     regions = None
     if law is not None and "empc" in runs:
-        regions = explicit_trace(law, runs["empc"].x[:-1])[0]
+        regions = explicit_trace(law, loop_parameters(law.problem, runs["empc"]))[0]
     return response_figure(
         runs, title=title or f"{scenario.name}: closed loop on the nonlinear plant",
         cart_limits=tuple(scenario.mpc.cart_bounds or (-0.5, 0.5)),
         input_bounds=scenario.input_bounds(), events=events,
         window_start=events[-1] if events else 0.0, regions=regions, marks=marks)
+
+
+def tracking_figure(runs: dict, *, title: str = "", rate_bound=None, cart_limits=None):
+    """Setpoint tracking: the cart and its setpoint, the tracking error, and the input's step
+    |u_k - u_(k-1)| against the rate limit, for each controller.
+
+    Parameters
+    ----------
+    runs : dict name -> SimulationResult
+        Each with ``setpoint`` (n+1,), m.
+    title : str
+    rate_bound : float, optional
+        du_max, N per step (dotted line).
+    cart_limits : (float, float), optional
+        Drawn when the cart comes near them.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True, layout="constrained")
+    ref = next(iter(runs.values()))
+    axes[0].step(ref.t, ref.setpoint, where="post", color="#BBBBBB", lw=2.5, label="setpoint",
+                 zorder=1)
+    for name, run in runs.items():
+        kw = dict(LINE_STYLES.get(name, {"color": "#009E73", "lw": 1.3, "ls": "-"}))
+        kw["label"] = LABELS.get(name, name)
+        axes[0].plot(run.t, run.x[:, 0], **kw)
+        axes[1].plot(run.t, 1e3 * (run.x[:, 0] - run.setpoint), **kw)
+        du = np.abs(np.diff(np.r_[0.0, run.u]))
+        axes[2].plot(run.t[:-1], du, **kw)
+    if cart_limits is not None:
+        peak = max(np.abs(r.x[:, 0]).max() for r in runs.values())
+        for lim in cart_limits:
+            if _near(peak, abs(lim)):
+                axes[0].axhline(lim, color=EDGE_COLOUR, ls=":", lw=1)
+    if rate_bound is not None:
+        axes[2].axhline(rate_bound, color=EDGE_COLOUR, ls=":", lw=1,
+                        label=f"rate limit {rate_bound:g} N/step")
+    axes[0].set_ylabel("cart (m)")
+    axes[1].set_ylabel("cart − setpoint (mm)")
+    axes[2].set_ylabel("|u_k − u_k−1| (N)")
+    axes[2].set_xlabel("t (s)")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[2].legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def scenario_tracking_figure(scenario, runs: dict, title: str | None = None):
+    """:func:`tracking_figure` with the scenario's rate limit and cart bounds."""
+    return tracking_figure(runs, title=title or f"{scenario.name}: cart setpoint tracking",
+                           rate_bound=scenario.mpc.input_rate_bound,
+                           cart_limits=tuple(scenario.mpc.cart_bounds or (-0.5, 0.5)))
 
 
 def scenario_partition_figure(name: str, partition, problem, planes=((0, 1),), at=None,

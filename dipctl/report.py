@@ -203,6 +203,8 @@ class CaseResult:
     section_png: str | None
     #: The case whose section figure this one shares (the same partition), or None.
     section_of: str | None = None
+    #: The tracking figure (cart, setpoint, input steps), with simulation.setpoints.
+    tracking_png: str | None = None
 
 
 def _resolve(item) -> Scenario:
@@ -255,6 +257,10 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
     response = f"{name}-response.png"
     plots.save(plots.scenario_response_figure(scenario, runs, law, study_marks(name, runs)),
                out_dir / response)
+    tracking = None
+    if scenario.simulation.setpoints:
+        tracking = f"{name}-tracking.png"
+        plots.save(plots.scenario_tracking_figure(scenario, runs), out_dir / tracking)
     section, section_of = None, None
     if build is not None:
         key = _partition_digest(build.partition)
@@ -268,7 +274,7 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
                                                        SECTION_PLANES, None, "active",
                                                        scenario), out_dir / section)
     return CaseResult(scenario=scenario, runs=runs, build=build, response_png=response,
-                      section_png=section, section_of=section_of)
+                      section_png=section, section_of=section_of, tracking_png=tracking)
 
 
 # --------------------------------------------------------------------------------------------
@@ -615,6 +621,11 @@ def build_document(cases: dict, cache_dir, elapsed: float) -> Document:
                  "law's fallback acted (grey) or the hard QP was infeasible (hatched red); "
                  "bands: 2 % of each controller's own peak after the last push (▼: settled); "
                  "bottom strip: the explicit MPC's region per step.")
+        if case.tracking_png:
+            doc.image(case.tracking_png, f"{name}: setpoint tracking")
+            doc.para("Setpoint tracking: the cart against its setpoint schedule (grey), the "
+                     "tracking error in mm, and the input's step per sample against the rate "
+                     "limit (dotted red; the LQR knows no rate limit).")
         if case.section_of:
             doc.para(f"Partition: the same as {case.section_of}'s (its sections are shown "
                      "there).")

@@ -268,3 +268,27 @@ def test_expectation_equal_within_a_tolerance():
                 "empc.stabilized == true within 1", "empc.u_peak == 1 within"):
         with pytest.raises(ExpectationSyntaxError):
             check_expectation(bad, ("mpc", "empc"))
+
+
+def test_verify_samples_setpoints_and_previous_inputs(sc, tmp_path):
+    from dipctl.verify import verify_scenario
+
+    rep = verify_scenario(sc, tmp_path, samples=400, seed=1)
+    assert rep["ok"], rep
+    assert rep["closed_loop_states"] == 3 * 400  # three controllers, 2 s at 5 ms
+    assert rep["feasible_states"] > 0 and rep["max_du"] <= 1e-6
+    # the worst state is a parameter: state, setpoint and previous input (8 numbers), the
+    # latter two inside their box ranges
+    w = np.array(rep["worst_state"])
+    assert w.size == 8 and -0.3 <= w[6] <= 0.3 and -12 <= w[7] <= 12
+
+
+def test_tracking_figure(loops):
+    from dipctl import plots
+
+    fig = plots.tracking_figure(loops, rate_bound=DU, cart_limits=(C_LO, C_HI))
+    axes = fig.axes
+    assert len(axes) == 3
+    # the rate limit is drawn where it is, and each controller's steps are plotted
+    assert any(np.allclose(line.get_ydata(), DU) for line in axes[2].get_lines())
+    assert len(axes[2].get_lines()) == len(loops) + 1
