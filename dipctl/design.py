@@ -79,32 +79,42 @@ def lqr_gain(scenario) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MPCProblem:
-    """The MPC problem of a scenario as a multi-parametric QP in the current state x.
+    """The MPC problem of a scenario as a multi-parametric QP in the parameter θ.
 
     .. math::
 
-        \\min_z \\tfrac12 z^T H z + (F x + c)^T z \\quad \\text{s.t.}\\quad G z \\le W + S x
+        \\min_z \\tfrac12 z^T H z + (F θ + c)^T z \\quad \\text{s.t.}\\quad G z \\le W + S θ
 
+    ``θ = x`` for the regulation problem; with a cart setpoint r, ``θ = x - r e_cart`` (the
+    cart position does not enter the dynamics, so the predictions and the cost are the
+    regulation ones in it), followed by r itself when a cart bound makes it matter, and by the
+    previously applied input u_prev with an input-rate limit (:meth:`parameter`).
     ``z = [u_0, ..., u_{Nu-1}]`` (plus one slack ``eps >= 0`` when the cart bound is soft). The cost
     is ``sum_{k<N} x_k'Qx_k + u_k'Ru_k + x_N'Px_N`` (+ ``rho*eps + eps**2`` when soft) condensed
-    over the prediction; the constant term in x is dropped.
+    over the prediction; the constant term in θ is dropped.
 
     Attributes
     ----------
     H : ndarray (nz, nz)
-    F : ndarray (nz, 6)
+    F : ndarray (nz, n_theta)
     c : ndarray (nz,)
     G : ndarray (m, nz)
     W : ndarray (m,)
-    S : ndarray (m, 6)
-    lower, upper : ndarray (6,)
-        The state box over which the explicit solution is computed.
+    S : ndarray (m, n_theta)
+    lower, upper : ndarray (n_theta,)
+        The parameter box over which the explicit solution is computed (the state box, then
+        ``regions.box.setpoint`` and ``regions.box.previous_input`` where they are parameters).
     row_labels : tuple of str, length m
-        What each constraint row is, e.g. ``"u[0] <= 12"`` or ``"cart[5] >= -0.5"``.
+        What each constraint row is, e.g. ``"u[0] <= 12"``, ``"cart[5] >= -0.5"``,
+        ``"u[0] - u[-1] <= 0.5"`` or ``"terminal[3]"``.
     n_moves : int
         Nu, the number of free input moves (the first ``n_moves`` entries of z).
     lqr : LQRDesign
     model : LinearModel
+    has_setpoint, has_previous_input : bool
+        Whether θ has the setpoint (index 6) and the previous input (last).
+    terminal_facets : int or None
+        Facets of the terminal set (``mpc.terminal_set``), None without one.
     """
 
     H: np.ndarray

@@ -84,6 +84,11 @@ def box_warnings(scenario) -> list[str]:
         # (components the event does not set are taken from x0: only the set ones are judged)
         out += outside(np.where([j in sets for j in range(len(y))], y, np.clip(y, lower, upper)),
                        f"the disturbance at t = {t:g} s")
+    if scenario.tracks_setpoints() and scenario.mpc.cart_bounds is not None:
+        lo, hi = scenario.setpoint_range()
+        out += [f"{scenario.name}: the setpoint {sp.cart:g} m at t = {sp.time:g} s lies outside "
+                f"regions.box.setpoint [{lo:g}, {hi:g}]: the explicit law's fallback acts there"
+                for sp in scenario.simulation.setpoints if not lo <= sp.cart <= hi]
     return out
 
 

@@ -1098,10 +1098,12 @@ class Scenario(_Model):
             problems.append((where, f"the condensed QP would have {rows} constraint rows (2 per "
                              f"bounded input or cart step); at most {MAX_ROWS}: bound fewer "
                              "steps (cart_bound_steps) or shorten the horizon"))
-        elif rows * (nz + 6) > MAX_QP_SIZE:
-            problems.append((where, f"the condensed QP would be {rows} rows x {nz} moves (+ 6 "
-                             f"states) = {rows * (nz + 6)} numbers; at most {MAX_QP_SIZE}: "
-                             "fewer bounded steps or fewer free moves (control_horizon)"))
+        elif rows * (nz + self.parameter_count()) > MAX_QP_SIZE:
+            n_theta = self.parameter_count()
+            problems.append((where, f"the condensed QP would be {rows} rows x {nz} moves (+ "
+                             f"{n_theta} parameters) = {rows * (nz + n_theta)} numbers; at most "
+                             f"{MAX_QP_SIZE}: fewer bounded steps or fewer free moves "
+                             "(control_horizon)"))
         lam = self.unstable_eigenvalue()
         if lam * Ts > MAX_LAMBDA_TS:
             problems.append((("sample_time",),
@@ -1236,6 +1238,13 @@ class Scenario(_Model):
     def tracks_setpoints(self) -> bool:
         """Whether the scenario has a setpoint schedule (a nonzero setpoint at some time)."""
         return any(sp.cart != 0 for sp in self.simulation.setpoints)
+
+    def parameter_count(self) -> int:
+        """Dimension of the QP's parameter: the 6 states, + 1 for the setpoint (setpoints and a
+        cart bound), + 1 for the previous input (a rate limit); see
+        :meth:`dipctl.design.MPCProblem.parameter`."""
+        return (6 + (self.tracks_setpoints() and self.mpc.cart_bounds is not None)
+                + (self.mpc.input_rate_bound is not None))
 
     def setpoint_range(self) -> tuple[float, float]:
         """``regions.box.setpoint``, default the cart bound range (m)."""

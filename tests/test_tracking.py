@@ -292,3 +292,11 @@ def test_tracking_figure(loops):
     # the rate limit is drawn where it is, and each controller's steps are plotted
     assert any(np.allclose(line.get_ydata(), DU) for line in axes[2].get_lines())
     assert len(axes[2].get_lines()) == len(loops) + 1
+
+
+def test_box_warning_for_a_setpoint_outside_its_range():
+    from dipctl.explicit import box_warnings
+
+    assert not box_warnings(small())
+    warn = box_warnings(small(**{"simulation.setpoints": [{"time": 0.2, "cart": 0.32}]}))
+    assert len(warn) == 1 and "regions.box.setpoint" in warn[0]
