@@ -39,7 +39,7 @@ def reference_qp(sc, x, r, u_prev):
     m = linear_model(sc)
     A, B = m.A, m.B[:, 0]
     Q, R = sc.weight_matrices()
-    P = sla.solve_discrete_are(A, m.B, Q, R)
+    P = sla.solve_discrete_are(A, m.B, Q, R) if sc.mpc.terminal_weight == "dare" else Q
     e = np.eye(6)[0]
     mpc = sc.mpc
 
@@ -300,3 +300,45 @@ def test_box_warning_for_a_setpoint_outside_its_range():
     assert not box_warnings(small())
     warn = box_warnings(small(**{"simulation.setpoints": [{"time": 0.2, "cart": 0.32}]}))
     assert len(warn) == 1 and "regions.box.setpoint" in warn[0]
+
+
+def test_terminal_weight_q_against_the_independent_qp():
+    sc = small(**{"mpc.terminal_weight": "q", "mpc.input_rate_bound": 2.0})
+    ctrl = online_mpc(sc)
+    X, R, Up = states(8, 4)
+    differs = 0
+    dare = online_mpc(small(**{"mpc.input_rate_bound": 2.0}))
+    for x, r, up in zip(X, R, Up, strict=True):
+        out = reference_u0(sc, x, r, up)
+        if out is None:
+            continue
+        u = float(ctrl.evaluate(x, reference=r, u_prev=up)[0])
+        assert abs(u - out[0]) <= 1e-8 * max(1.0, abs(out[0]))
+        differs += abs(u - float(dare.evaluate(x, reference=r, u_prev=up)[0])) > 1e-6
+    assert differs  # (Q is not the DARE solution: the law changes)
+
+
+def test_new_options_off_keep_the_problem_and_the_cache_key():
+    from cases import scenario_data
+
+    from dipctl.cache import cache_key
+    from dipctl.explicit import closed_loop_definition, partition_settings, problem_arrays
+
+    def key(sc):
+        p = mpc_problem(sc)
+        return cache_key(problem_arrays(p), partition_settings(p, 1e-6,
+                                                               closed_loop_definition(sc)))
+
+    import yaml
+
+    data = scenario_data()
+    for section, keys in (("mpc", ("input_rate_bound", "terminal_weight", "terminal_set")),
+                          ("simulation", ("setpoints",))):
+        for k in keys:
+            data[section].pop(k, None)  # the scenario as written before these fields existed
+    before = parse_scenario(yaml.safe_dump(data), "old.yaml")
+    now = parse_scenario(scenario_text({}), "now.yaml")
+    assert key(before) == key(now)
+    for changes in ({"mpc.input_rate_bound": 1.0}, {"mpc.terminal_weight": "q"},
+                    {"simulation.setpoints": [{"time": 1.0, "cart": 0.1}]}):
+        assert key(parse_scenario(scenario_text(changes), "x.yaml")) != key(now), changes
