@@ -42,12 +42,12 @@ OTHER_FILL = "#DDDDDD"
 EDGE_COLOUR = "#CC3311"  # Tol vibrant red: the feasible set's edge
 AXIS_LABELS = ("cart (m)", "θ1 (deg)", "θ2 (deg)", "cart velocity (m/s)", "θ̇1 (deg/s)",
                "θ̇2 (deg/s)")
-#: Per parameter component: the six states, then the setpoint and the previous input (when the
-#: law has them; with a setpoint the state components are relative to it).
-SHORT_NAMES = ("cart", "θ1", "θ2", "ẋ", "θ̇1", "θ̇2", "r", "u_prev")
-SHORT_UNITS = (" m", "°", "°", " m/s", "°/s", "°/s", " m", " N")
-#: Display factor per component (angles in degrees).
-DISPLAY = (1.0, 180 / math.pi, 180 / math.pi, 1.0, 180 / math.pi, 180 / math.pi, 1.0, 1.0)
+SHORT_NAMES = ("cart", "θ1", "θ2", "ẋ", "θ̇1", "θ̇2")
+SHORT_UNITS = (" m", "°", "°", " m/s", "°/s", "°/s")
+#: Display factor per state component (angles in degrees).
+DISPLAY = (1.0, 180 / math.pi, 180 / math.pi, 1.0, 180 / math.pi, 180 / math.pi)
+#: The law's parameters past the state (MPCProblem.parameter_names): short name, unit, factor.
+EXTRA_PARAMETERS = {"setpoint": ("r", " m", 1.0), "previous_input": ("u_prev", " N", 1.0)}
 SETTLING_FRACTION = 0.02
 SLACK_LABELS = {"eps >= 0": "slack 0"}
 
@@ -99,17 +99,24 @@ def active_set_label(active_row, row_labels) -> str:
     return ", ".join(names) if names else "unconstrained"
 
 
-def _fixed_text(section) -> str:
+def _fixed_text(section, parameter_names=None) -> str:
+    """The fixed components of a section, e.g. ``ẋ = 0 m/s, r = 0.1 m``; past the six states
+    the names come from ``parameter_names`` (``MPCProblem.parameter_names``)."""
     parts = []
     for k, v in enumerate(section.at):
         if k in section.plane:
             continue
-        parts.append(f"{SHORT_NAMES[k]} = {v * DISPLAY[k]:.3g}{SHORT_UNITS[k]}")
+        if k < len(SHORT_NAMES):
+            name, unit, factor = SHORT_NAMES[k], SHORT_UNITS[k], DISPLAY[k]
+        else:
+            extra = parameter_names[k] if parameter_names and k < len(parameter_names) else ""
+            name, unit, factor = EXTRA_PARAMETERS.get(extra, (f"θ{k}", "", 1.0))
+        parts.append(f"{name} = {v * factor:.3g}{unit}")
     return ", ".join(parts)
 
 
 def partition_figure(sections, row_labels, *, titles=None, color: str = "active", law=None,
-                     input_bounds=None, suptitle: str | None = None):
+                     input_bounds=None, suptitle: str | None = None, parameter_names=None):
     """Sections of a partition side by side: filled by active set (with a key) or by u0.
 
     Parameters
@@ -126,6 +133,9 @@ def partition_figure(sections, row_labels, *, titles=None, color: str = "active"
         For ``color="u0"``: ``law_F``, ``law_g`` of each region.
     input_bounds : (float, float), optional
         The colour range of u0 (default: its range in the sections).
+    parameter_names : sequence of str, optional
+        ``MPCProblem.parameter_names``: names the fixed components past the six states
+        (setpoint, previous input) in the subtitles.
     """
     if color not in ("active", "u0"):
         raise ValueError(f"color must be 'active' or 'u0', got {color!r}")
@@ -179,8 +189,9 @@ def partition_figure(sections, row_labels, *, titles=None, color: str = "active"
         ax.set_ylabel(AXIS_LABELS[s.plane[1]])
         n_sets = len({tuple(np.flatnonzero(r)) for r in s.active})
         head = title or ""
-        sub = (f"{len(s.polygons)} regions cut, {n_sets} active sets\nat {_fixed_text(s)}"
-               if s.in_box else f"the point is outside the box:\n{_fixed_text(s)}")
+        fixed = _fixed_text(s, parameter_names)
+        sub = (f"{len(s.polygons)} regions cut, {n_sets} active sets\nat {fixed}"
+               if s.in_box else f"the point is outside the box:\n{fixed}")
         ax.set_title(f"{head}\n{sub}" if head else sub, fontsize=8)
     handles = []
     if color == "active":
@@ -569,6 +580,7 @@ def scenario_partition_figure(name: str, partition, problem, planes=((0, 1),), a
     bounds = scenario.input_bounds() if scenario is not None else None
     return partition_figure(sections, problem.row_labels, color=color, law=partition,
                             input_bounds=bounds,
+                            parameter_names=getattr(problem, "parameter_names", None),
                             suptitle=f"{name}: exact sections of the {partition.n_regions}-region "
                                      "partition")
 

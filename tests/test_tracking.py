@@ -342,3 +342,17 @@ def test_new_options_off_keep_the_problem_and_the_cache_key():
     for changes in ({"mpc.input_rate_bound": 1.0}, {"mpc.terminal_weight": "q"},
                     {"simulation.setpoints": [{"time": 1.0, "cart": 0.1}]}):
         assert key(parse_scenario(scenario_text(changes), "x.yaml")) != key(now), changes
+
+
+def test_section_subtitles_name_the_parameters_past_the_state():
+    from types import SimpleNamespace
+
+    from dipctl.plant import STATE_NAMES
+    from dipctl.plots import _fixed_text
+
+    rate_only = SimpleNamespace(at=np.r_[np.zeros(6), 2.0], plane=(0, 1))
+    text = _fixed_text(rate_only, (*STATE_NAMES, "previous_input"))
+    assert text.endswith("u_prev = 2 N") and "r =" not in text
+    both = SimpleNamespace(at=np.r_[np.zeros(6), 0.1, -3.0], plane=(0, 1))
+    assert _fixed_text(both, mpc_problem(small()).parameter_names).endswith(
+        "r = 0.1 m, u_prev = -3 N")
