@@ -37,6 +37,8 @@ class SimulationResult:
     x_est : ndarray (n, 6) or None
         The state estimate the controller was given at each sample (``None`` with the
         ``true_state`` estimator: it was given ``x[:-1]``).
+    setpoint : ndarray (n+1,)
+        The cart setpoint at each sample, m (``simulation.setpoints``; 0 without one).
     metrics : dict
         See :func:`dipctl.metrics.compute_metrics`; extra controller counters are merged in.
     """
@@ -50,6 +52,7 @@ class SimulationResult:
     fallback: np.ndarray | None = None
     infeasible: np.ndarray | None = None
     x_est: np.ndarray | None = None
+    setpoint: np.ndarray | None = None
 
     @property
     def controller_states(self) -> np.ndarray:
@@ -73,8 +76,10 @@ def run(scenario, ctrl) -> SimulationResult:
     Parameters
     ----------
     scenario : Scenario
-    ctrl : object with ``evaluate(x) -> (1,)`` (and optionally ``reset()``, ``name`` and the
-        counters ``unsolved``, ``outside_partition_steps``, ``infeasible_steps``)
+    ctrl : object with ``evaluate(x, reference=r, u_prev=u) -> (1,)`` (and optionally
+        ``reset()``, ``name`` and the counters ``unsolved``, ``outside_partition_steps``,
+        ``infeasible_steps``); ``reference`` is the cart setpoint due at the sample (m),
+        ``u_prev`` the input applied over the previous sample (N; 0 at the first)
     """
     # (imported here: the estimator's design pulls in python-control, which a loop on the true
     # state does not need)
@@ -94,6 +99,7 @@ def run(scenario, ctrl) -> SimulationResult:
     kalman = scenario_kalman(scenario)
 
     t = np.arange(n + 1) * Ts
+    setpoint = scenario.setpoint_schedule(t)
     x = np.zeros((n + 1, 6))
     u = np.zeros(n)
     step_times = np.zeros(n)
@@ -128,7 +134,7 @@ def run(scenario, ctrl) -> SimulationResult:
             x_est[k] = x_seen = kalman.correct(prior, x[k, measured] + noise[k])
         before = counters()
         start = time.perf_counter()
-        uk = ctrl.evaluate(x_seen)
+        uk = ctrl.evaluate(x_seen, reference=setpoint[k], u_prev=u[k - 1] if k else 0.0)
         step_times[k] = time.perf_counter() - start
         after = counters()
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]
@@ -138,7 +144,7 @@ def run(scenario, ctrl) -> SimulationResult:
     window_start = scenario.last_disturbance_time()
     cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)
     metrics = compute_metrics(t, x, u, step_times, window_start=window_start,
-                              cart_limits=tuple(cart_limits))
+                              cart_limits=tuple(cart_limits), setpoint=setpoint)
     if kalman is not None:
         metrics.update(estimate_metrics(x[:-1], x_est))
     # Counters of the online and explicit MPC (QP steps not solved, fallback steps, steps
@@ -149,6 +155,8 @@ def run(scenario, ctrl) -> SimulationResult:
         metrics["outside_partition_steps"] = int(ctrl.outside_partition_steps)
     if hasattr(ctrl, "infeasible_steps"):
         metrics["infeasible_steps"] = int(ctrl.infeasible_steps)
+    if getattr(ctrl, "terminal_facets", None) is not None:  # (mpc.terminal_set)
+        metrics["terminal_facets"] = int(ctrl.terminal_facets)
     return SimulationResult(controller=name, t=t, x=x, u=u, step_times=step_times,
                             metrics=metrics, fallback=fallback, infeasible=infeasible,
-                            x_est=x_est if kalman is not None else None)
+                            x_est=x_est if kalman is not None else None, setpoint=setpoint)

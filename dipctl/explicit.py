@@ -69,6 +69,10 @@ def closed_loop_definition(scenario) -> dict:
         out["measurement"] = {"states": list(meas.states), "noise": meas.noise_std().tolist(),
                               "seed": int(meas.seed), "estimator": meas.estimator,
                               "process_noise": float(meas.process_noise)}
+    # (only when set: a scenario without a schedule keeps the key it always had)
+    if scenario.simulation.setpoints:
+        out["setpoints"] = [[float(sp.time), float(sp.cart)]
+                            for sp in scenario.simulation.setpoints]
     return out
 
 
@@ -95,6 +99,11 @@ def box_warnings(scenario) -> list[str]:
         # (components the event does not set are taken from x0: only the set ones are judged)
         out += outside(np.where([j in sets for j in range(len(y))], y, np.clip(y, lower, upper)),
                        f"the disturbance at t = {t:g} s")
+    if scenario.tracks_setpoints() and scenario.mpc.cart_bounds is not None:
+        lo, hi = scenario.setpoint_range()
+        out += [f"{scenario.name}: the setpoint {sp.cart:g} m at t = {sp.time:g} s lies outside "
+                f"regions.box.setpoint [{lo:g}, {hi:g}]: the explicit law's fallback acts there"
+                for sp in scenario.simulation.setpoints if not lo <= sp.cart <= hi]
     return out
 
 
@@ -120,7 +129,8 @@ class _Deadline:
 
 
 def closed_loop_cover(scenario, check=None):
-    """The states of the scenario's closed loop under the online MPC, (n, 6): the partition
+    """The parameters (states, with the setpoint and previous input where the law has them)
+    of the scenario's closed loop under the online MPC, (n, n_theta): the partition
     keeps a region for each one in its box however thin (:func:`dipctl.mpqp.solve_mpqp`'s
     ``cover``), so that the explicit MPC's own closed loop never needs its fallback. With the
     exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states.
@@ -136,9 +146,20 @@ def closed_loop_cover(scenario, check=None):
     if scenario.simulation.duration > limit:
         scenario = scenario.model_copy(update={"simulation": scenario.simulation.model_copy(
             update={"duration": limit})})
-    # The states the controller is evaluated at: with an estimator, the estimates.
     ctrl = online_mpc(scenario)
-    return run(scenario, ctrl if check is None else _Deadline(ctrl, check)).controller_states
+    result = run(scenario, ctrl if check is None else _Deadline(ctrl, check))
+    return loop_parameters(ctrl.problem, result)
+
+
+def loop_parameters(problem, result):
+    """The QP parameter at each control step of a closed-loop run, (n, n_theta): the state the
+    controller was given (the estimate, with an estimator), the setpoint then in force and the
+    input applied one step before (0 before the first)."""
+    n = result.u.size
+    reference = (np.zeros(n) if getattr(result, "setpoint", None) is None
+                 else result.setpoint[:n])
+    u_prev = np.r_[0.0, result.u[:-1]] if n else np.zeros(0)
+    return problem.parameter(result.controller_states[:n], reference, u_prev).reshape(n, -1)
 
 
 @dataclass(frozen=True)
@@ -315,12 +336,18 @@ class ExplicitMPC:
         """Fallback steps where the hard QP was infeasible (known with ``fallback="mpc"``)."""
         return 0 if self.online is None else int(self.online.infeasible)
 
+    @property
+    def terminal_facets(self) -> int | None:
+        """Facets of the QP's terminal set (``mpc.terminal_set``), None without one."""
+        return self.law.problem.terminal_facets
+
     def reset(self) -> None:
         self.outside_partition_steps = 0
         if self.online is not None:
             self.online.reset()
 
     def _fallback(self, x):
+        """The fallback's input at one parameter x (n_theta,)."""
         if self.fallback == "mpc":
             if self.online is None:
                 self.online = online_fallback(self.law.problem, None)
@@ -335,9 +362,21 @@ class ExplicitMPC:
             i = self.law.fast.nearest(x)
             if i >= 0:  # (-1: an empty partition)
                 return (p.law_F[i] @ x + p.law_g[i])[:1]
-        return -(self.law.problem.lqr.K @ x)
+        return -(self.law.problem.lqr.K @ x[:6])
 
-    def evaluate(self, x):
+    def evaluate(self, x, reference=0.0, u_prev=0.0):
+        """u0 at state(s) x (6,) or (n, 6), cart setpoint ``reference`` (m) and previous input
+        ``u_prev`` (N) (floats or one per state): the law at the QP's parameter
+        (:meth:`~dipctl.design.MPCProblem.parameter`), the fallback outside the partition."""
+        problem = self.law.problem
+        if problem.has_setpoint or problem.has_previous_input or np.any(
+                np.asarray(reference) != 0):
+            x = problem.parameter(x, reference, u_prev)
+        return self.evaluate_parameter(x)
+
+    def evaluate_parameter(self, x):
+        """u0 at the QP's parameter(s) theta (n_theta,) or (n, n_theta) (the state itself for
+        the regulation problem)."""
         if type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64:
             # The closed loop's path: one state, no conversions (a few µs in all).
             u = self.law.fast.u0(x if x.flags.c_contiguous else np.ascontiguousarray(x))
@@ -347,7 +386,7 @@ class ExplicitMPC:
             return self._fallback(x)
         x = np.asarray(x, float)
         if x.ndim == 1:
-            return self.evaluate(np.ascontiguousarray(x))
+            return self.evaluate_parameter(np.ascontiguousarray(x))
         u = self.law.evaluate(x)
         bad = np.isnan(u[:, 0])
         if bad.any():

@@ -205,6 +205,8 @@ class CaseResult:
     section_of: str | None = None
     #: The robustness figure (noise, estimator, mismatch against the pushes alone), or None.
     robustness_png: str | None = None
+    #: The tracking figure (cart, setpoint, input steps), with simulation.setpoints.
+    tracking_png: str | None = None
 
 
 def _resolve(item) -> Scenario:
@@ -282,6 +284,10 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
                for c in scenario.controllers}
         robustness = f"{name}-robustness.png"
         plots.save(plots.robustness_figure(scenario, runs, ref), out_dir / robustness)
+    tracking = None
+    if scenario.simulation.setpoints:
+        tracking = f"{name}-tracking.png"
+        plots.save(plots.scenario_tracking_figure(scenario, runs), out_dir / tracking)
     section, section_of = None, None
     if build is not None:
         key = _partition_digest(build.partition)
@@ -295,7 +301,8 @@ def run_case(scenario: Scenario, out_dir: Path, cache_dir, tick,
                                                        SECTION_PLANES, None, "active",
                                                        scenario), out_dir / section)
     return CaseResult(scenario=scenario, runs=runs, build=build, response_png=response,
-                      section_png=section, section_of=section_of, robustness_png=robustness)
+                      section_png=section, section_of=section_of, robustness_png=robustness,
+                      tracking_png=tracking)
 
 
 # --------------------------------------------------------------------------------------------
@@ -650,6 +657,11 @@ def build_document(cases: dict, cache_dir, elapsed: float) -> Document:
                      "and the true plant equal to the model (the pushes alone); shaded red: the "
                      "pushes. Bottom: the estimate's error in θ1 against ±1σ of its "
                      "measurement noise.")
+        if case.tracking_png:
+            doc.image(case.tracking_png, f"{name}: setpoint tracking")
+            doc.para("Setpoint tracking: the cart against its setpoint schedule (grey), the "
+                     "tracking error in mm, and the input's step per sample against the rate "
+                     "limit (dotted red; the LQR knows no rate limit).")
         if case.section_of:
             doc.para(f"Partition: the same as {case.section_of}'s (its sections are shown "
                      "there).")
