@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dipctl import plant
+from dipctl.errors import Diverged
 from dipctl.metrics import compute_metrics, estimate_metrics
 
 
@@ -140,6 +141,13 @@ def run(scenario, ctrl) -> SimulationResult:
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]
         u[k] = min(max(float(np.asarray(uk).reshape(-1)[0]), u_lo), u_hi)
         x[k + 1] = plant.integrate_sample(x[k], u[k], t[k], Ts, params, substeps, loads)
+        # (one test for both: a NaN input passes the clamp and makes the next state NaN)
+        if not np.isfinite(x[k + 1]).all():
+            what = ("returned a non-finite input" if not np.isfinite(u[k])
+                    else "drove the plant's state to a non-finite value")
+            raise Diverged(f"simulation of {name} stopped at t = {t[k]:.4g} s: the controller "
+                           f"{what} (a broken law, or a run the integration cannot follow: "
+                           "raise simulation.substeps)")
 
     window_start = scenario.last_disturbance_time()
     cart_limits = scenario.mpc.cart_bounds or (-0.5, 0.5)

@@ -25,3 +25,8 @@ class CheckFailed(RuntimeError):
 class Stopped(RuntimeError):
     """Work stopped cleanly at a limit the user set (a build's time or region limit): exit 1,
     its message alone (it already says what stopped and why)."""
+
+
+class Diverged(Stopped):
+    """A closed-loop run stopped because its state stopped being finite (exit 1, its message
+    alone: which controller, when, and what to change)."""

@@ -356,3 +356,21 @@ def test_time_limit_of_a_scenario_build_counts_its_closed_loop_run(tmp_path):
             build_partition(sc, tmp_path, time_limit=limit)
         assert time.perf_counter() - start < limit + 1.0
         assert not [p for p in tmp_path.rglob("*.h5")]
+
+
+def test_a_law_returning_nan_stops_the_run_in_one_line():
+    """A broken controller (NaN input) stops the run at once with the controller and time
+    named, instead of filling the trajectory and the metrics with NaN."""
+    from dipctl.closed_loop import run
+    from dipctl.errors import Diverged
+
+    class Broken:
+        name = "broken"
+
+        def evaluate(self, x, **context):
+            return np.array([np.nan]) if x[0] > 0.2 else np.array([5.0])
+
+    sc = load_scenario("paper-case1")
+    with pytest.raises(Diverged, match=r"simulation of broken stopped at t = \S+ s: the "
+                                       "controller returned a non-finite input"):
+        run(sc, Broken())
