@@ -20,9 +20,19 @@ METRIC_KEYS = (
     "cart_peak_m", "cart_overshoot_m", "theta1_peak_deg", "theta2_peak_deg",
     "cart_settling_s", "theta1_settling_s", "theta2_settling_s", "u_peak",
     "cart_limit_held", "stabilized", "step_time_mean_us", "step_time_max_us",
+    "cart_final_error_m", "cart_rms_error_m", "du_peak",
 )
 #: Metrics that depend on the machine's speed, not on the numbers (they vary run to run).
 TIMING_METRICS = ("step_time_mean_us", "step_time_max_us")
+#: With a state estimator (``measurement.estimator: kalman``): the RMS over the run of the
+#: estimate's error per state component, in the units of the other metrics (m, deg, m/s, deg/s).
+ESTIMATE_METRICS = (
+    "estimate_rms_error_cart_m", "estimate_rms_error_theta1_deg",
+    "estimate_rms_error_theta2_deg", "estimate_rms_error_cart_velocity_mps",
+    "estimate_rms_error_theta1_rate_degps", "estimate_rms_error_theta2_rate_degps",
+)
+#: Factor from SI/radians to the unit of each ESTIMATE_METRICS entry.
+_ESTIMATE_SCALE = (1.0, 180.0 / math.pi, 180.0 / math.pi, 1.0, 180.0 / math.pi, 180.0 / math.pi)
 
 
 def settling_time(t, y, fraction: float = SETTLING_FRACTION):
@@ -65,7 +75,7 @@ def cart_peak_and_overshoot(cart):
 
 
 def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
-                    cart_limits=(-0.5, 0.5)) -> dict:
+                    cart_limits=(-0.5, 0.5), setpoint=None) -> dict:
     """The metrics of a run (see the README for each key's definition).
 
     Parameters
@@ -82,6 +92,11 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         Peaks, overshoot and settling are taken over t >= window_start (the last disturbance).
     cart_limits : (float, float)
         The track, m; ``cart_limit_held`` checks it over the whole run.
+    setpoint : ndarray (n+1,), optional
+        The cart setpoint at each sample, m (default 0): ``cart_final_error_m`` is
+        |cart - setpoint| at the last sample, ``cart_rms_error_m`` its RMS over every sample.
+        ``du_peak`` is the largest |u_k - u_(k-1)| applied, N per step, with u_(-1) = 0 (the
+        plant at rest before the run).
     """
     t = np.asarray(t, float)
     x = np.asarray(x, float)
@@ -94,6 +109,9 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
     finite_end = bool(np.all(np.isfinite(x[-1])))
     fallen = bool(np.any(~np.isfinite(x[:, 1:3])) or np.any(np.abs(x[:, 1:3]) > FALLEN_RAD))
     lo, hi = cart_limits
+    r = np.zeros(t.size) if setpoint is None else np.asarray(setpoint, float).reshape(-1)
+    cart_error = x[:, 0] - r
+    du = np.abs(np.diff(np.r_[0.0, u]))
     return {
         "cart_peak_m": peak,
         "cart_overshoot_m": overshoot,
@@ -107,7 +125,34 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         "stabilized": bool(finite_end and not fallen and np.all(np.abs(x[-1]) < STABLE_TOL)),
         "step_time_mean_us": float(st.mean()) if st.size else None,
         "step_time_max_us": float(st.max()) if st.size else None,
+        "cart_final_error_m": float(abs(cart_error[-1])),
+        "cart_rms_error_m": float(np.sqrt(np.mean(cart_error ** 2))),
+        "du_peak": float(du.max(initial=0.0)),
     }
+
+
+def estimate_metrics(x, x_est) -> dict:
+    """RMS error of the state estimate per component (:data:`ESTIMATE_METRICS`).
+
+    Parameters
+    ----------
+    x : ndarray (n, 6)
+        True states at the samples where the controller was called (SI units, radians).
+    x_est : ndarray (n, 6)
+        The estimates it was given there.
+
+    Returns
+    -------
+    dict
+        ``sqrt(mean_k (x_est - x)^2)`` per component in m, deg, m/s, deg/s (None for no samples
+        or a non-finite error).
+    """
+    err = np.asarray(x_est, float) - np.asarray(x, float)
+    out = {}
+    for j, (key, scale) in enumerate(zip(ESTIMATE_METRICS, _ESTIMATE_SCALE, strict=True)):
+        value = float(np.sqrt(np.mean(err[:, j] ** 2))) * scale if err.shape[0] else None
+        out[key] = value if value is not None and math.isfinite(value) else None
+    return out
 
 
 def json_safe(value):
