@@ -141,7 +141,8 @@ def _scenarios(args):
         variants = []
         if args.before:
             variants.append(("before", Path(args.before), {}))
-        variants.append(("this engine", here, {}))
+        if not args.coverage:  # (without a target this engine's walk is the same code path)
+            variants.append(("this engine", here, {}))
         variants += [(f"coverage {c:g}", here, {"coverage": c, "time_limit": args.time_limit})
                      for c in args.coverage]
         for label, root, kw in variants:

@@ -88,3 +88,17 @@ def test_scenario_regions_coverage():
     for bad in ("0", "1.5", "-0.5"):
         with pytest.raises(ValueError, match="coverage"):
             parse_scenario(f"name: a\nregions: {{coverage: {bad}}}\n")
+
+
+def test_stopping_rule_is_the_rule_of_three():
+    from dipctl.mpqp.refine import _met
+
+    assert _met([(30_000, 0, 0)], 0.9999)
+    assert not _met([(29_999, 0, 0)], 0.9999)
+    assert _met([(40_000, 1, 0)], 0.9999)  # 1 + 3 <= 4
+    assert not _met([(30_000, 2, 0)], 0.9999)  # an estimate of 99.993 % is not enough
+    # Newest first: a clean recent window counts even after bad early batches ...
+    assert _met([(8192, 9, 1)] + [(8192, 0, 0)] * 4, 0.9999)
+    # ... but a lucky short streak does not (the window must hold 3 / (1 - target) states).
+    assert not _met([(8192, 4, 1)] * 3 + [(8192, 0, 0)] * 3, 0.9999)
+    assert not _met([(10 ** 6, 0, 0)], 1.0)

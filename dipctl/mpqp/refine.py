@@ -50,8 +50,9 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     pass (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept. The estimate is the share
     covered over the most recent batches holding at least :func:`_window` feasible
     parameters: conservative, since the earlier of them were measured before later regions were
-    added. It stops when the estimate meets ``target``, when a whole window's misses could not be
-    given a region (lower-dimensional slivers, or rounding on a shared facet), or at the
+    added. It stops when the target is met with confidence (:func:`_met`), when a window's
+    misses could not be given a region (lower-dimensional slivers, or rounding on a shared
+    facet), or at the
     ``limits`` (time, regions; it stops there and says so, it does not raise).
 
     Returns a dict for the stats: ``coverage_target``, ``coverage_estimate``,
@@ -109,13 +110,14 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         added += batch_added
         history.append((feasible, misses, batch_added))
         win_f = win_m = win_a = 0
-        for f, m_, a in reversed(history):
+        for f, m_, a in reversed(history):  # the estimate: the last window of `need`
             win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
             if win_f >= need:
                 break
+        met = _met(history, target)
         now = time.perf_counter()
         trace.append((now - t0, 1.0 - win_m / win_f if win_f else None, int(win_f), len(fin.r)))
-        if win_f >= need and win_m <= (1.0 - target) * win_f:
+        if met:
             stopped = "met"
         elif win_f >= need and win_m and not win_a:
             stopped = "stalled"
@@ -135,6 +137,24 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         "refine_stopped": stopped,
         "refine_trace": trace,
     }
+
+
+def _met(history, target):
+    """Whether the most recent batches of ``history`` ((feasible, misses, added) each) show
+    the target met with confidence: some window of them, newest first, in which
+    misses + 3 <= (1 - target) x feasible (the rule of three: no miss among 3 / (1 - target)
+    states bounds the miss rate by 1 - target at about 95 % confidence; each miss asks for
+    1 / (1 - target) states more). A plain "estimate >= target" would stop on the first lucky
+    window: on cart-push it stopped at 2 misses in 32,768 states where an independent sample
+    then found 17 in 40,000."""
+    f_sum = m_sum = 0
+    for f, m_, _a in reversed(history):
+        f_sum, m_sum = f_sum + f, m_sum + m_
+        if m_sum + 3 <= (1.0 - target) * f_sum:
+            return True
+        if f_sum >= _WINDOW_MAX:
+            return False
+    return False
 
 
 def _held(fin, bb, k, x, eps):
