@@ -150,7 +150,7 @@ def _met(history, target):
     f_sum = m_sum = 0
     for f, m_, _a in reversed(history):
         f_sum, m_sum = f_sum + f, m_sum + m_
-        if m_sum + 3 <= (1.0 - target) * f_sum:
+        if m_sum + 3 <= (1.0 - target) * f_sum * (1.0 + 1e-9):  # (1 - 0.9999 < 1e-4 in floats)
             return True
         if f_sum >= _WINDOW_MAX:
             return False
