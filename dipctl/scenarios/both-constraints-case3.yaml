@@ -64,6 +64,7 @@ regions:                     # explicit partition (the study reports 19 regions)
     theta2_rate: 5           # rad/s
   tolerance: 1.0e-3          # drop thinner regions (Chebyshev radius, box scaled to [-1, 1]);
                              # ~100,000 slivers are thinner than this (docs/constraints.md)
+  coverage: null             # or a coverage target, e.g. 0.9999 (docs/scenario-format.md)
   max_regions: 100000        # stop the build beyond this many regions
   time_limit: 600            # s
   outside: mpc               # outside the partition: the exact online QP

@@ -64,6 +64,7 @@ regions:                     # explicit partition (the study reports 19 regions)
     theta2_rate: 5           # rad/s
   tolerance: 1.0e-9          # keep regions thicker than this (Chebyshev radius, box scaled to
                              # [-1, 1]); 1e-9 gives the study's 19 regions, 1e-6 gives 17
+  coverage: null             # or a coverage target, e.g. 0.9999 (docs/scenario-format.md)
   max_regions: 100000        # stop the build beyond this many regions
   time_limit: 600            # s
   outside: mpc               # outside the partition: the exact online QP
