@@ -185,6 +185,9 @@ def check_structure(arrays: dict, problem: dict, key: str | None = None,
                 settings["cover"] = json.loads(cover)
             except (TypeError, ValueError):
                 _fail("provenance/cover is not the JSON the key was made of")
+        target = arrays.get("stats.coverage_target")
+        if target is not None:  # regions.coverage (part of the key when given)
+            settings["coverage"] = float(target)
         if cache_key(prob, settings) != key:
             _fail("the stored problem and box are not those the file's key was made of")
 

@@ -68,10 +68,10 @@ def test_time_limit_stops_the_refinement_with_a_warning():
         part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=1.0,
                           time_limit=0.5)
     assert part.stats["coverage_met"] is False
-    assert part.stats["refine_stopped"] == "time_limit"
     assert part.n_regions == 3  # the sliver was found in the first batch
     msgs = [str(w.message) for w in caught if issubclass(w.category, AccuracyWarning)]
-    assert any("coverage target 100 % was not met" in m for m in msgs)
+    assert any("coverage target 100 % was not met" in m and "stopped: time_limit" in m
+               for m in msgs)
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.1, 1.5])
@@ -102,3 +102,19 @@ def test_stopping_rule_is_the_rule_of_three():
     # ... but a lucky short streak does not (the window must hold 3 / (1 - target) states).
     assert not _met([(8192, 4, 1)] * 3 + [(8192, 0, 0)] * 3, 0.9999)
     assert not _met([(10 ** 6, 0, 0)], 1.0)
+
+
+def test_a_partition_built_to_a_target_is_cached_and_read_back(tmp_path):
+    # The target is part of the cache key, and the file's own check recomputes that key.
+    from dipctl.explicit import build_partition
+    from dipctl.scenario import load_scenario
+
+    sc = load_scenario("paper-case1")
+    sc = sc.model_copy(update={"regions": sc.regions.model_copy(update={"coverage": 0.999})})
+    first = build_partition(sc, tmp_path)
+    again = build_partition(sc, tmp_path)
+    plain = build_partition(load_scenario("paper-case1"), tmp_path)
+    assert not first.cache_hit and again.cache_hit
+    stats = again.partition.stats
+    assert stats["coverage_met"] and stats["coverage_target"] == 0.999
+    assert plain.key != first.key

@@ -259,6 +259,7 @@ def _solve(
             seeds = [] if act0 is None else [act0]
     t_explore = time.perf_counter()
     workers_used = 1
+    refine_stopped = "no exploration"
     if seeds:
         # The problem's affine data as [linear | constant] blocks, for _affine_law.
         _TASK.update(nrm=nrm, tol=tol, qp=(H, np.hstack([F, c[:, None]]), G,
@@ -273,8 +274,12 @@ def _solve(
                         t0, time_limit, "while covering the closed loop's states"))
                 # Last: it is the one stage that stops at the limits instead of raising.
                 if coverage is not None:
-                    stats_extra.update(_refine(nrm, counter, limits, t0, state, fin, pool,
-                                               float(coverage), seed))
+                    refined = _refine(nrm, counter, limits, t0, state, fin, pool,
+                                      float(coverage), seed)
+                    # (stats hold finite numbers only: the cache stores and checks them)
+                    refine_stopped = refined.pop("refine_stopped")
+                    refined.pop("refine_trace")
+                    stats_extra.update({k: v for k, v in refined.items() if v is not None})
                 workers_used = pool.used
         finally:
             _TASK.clear()
@@ -333,7 +338,7 @@ def _solve(
             f"feasible parameters with {part['n_regions']} regions")
         warnings.warn(AccuracyWarning(
             f"solve_mpqp: the coverage target {100 * coverage:g} % was not met: {reached} "
-            f"(stopped: {stats.get('refine_stopped', 'no exploration')}); raise the time "
+            f"(stopped: {refine_stopped}); raise the time "
             "limit or max_regions, or lower the target."), stacklevel=3)
     if progress is not None:
         progress(part["n_regions"], 0, stats["build_seconds"])
