@@ -170,7 +170,7 @@ class DaskSession:
             return fut
 
         first = [f for f in (submit() for _ in range(window)) if f is not None]
-        pending = as_completed(first)
+        pending = as_completed(first, loop=self.client.loop)
         try:
             for fut in pending:
                 i = index.pop(fut.key)
@@ -295,7 +295,9 @@ def _open(spec: DaskExecutor) -> DaskSession:
     bokeh = importlib.util.find_spec("bokeh") is not None
     cluster = LocalCluster(n_workers=spec.workers or _default_workers(), threads_per_worker=1,
                            processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0" if bokeh else None,
+                           # (the scheduler's HTTP server runs with or without bokeh: on a
+                           # free loopback port, never the default :8787 on every interface)
+                           dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR, env=dict(WORKER_ENV))
     try:
         client = Client(cluster, timeout=spec.connect_timeout, set_as_default=False)

@@ -119,7 +119,7 @@ class BuildResult:
 
 def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=None,
                     on_wait=None, max_regions=None, time_limit=None,
-                    cover_closed_loop: bool = True) -> BuildResult:
+                    cover_closed_loop: bool = True, executor=None) -> BuildResult:
     """Build the scenario's partition, or load it from the cache when it is there.
 
     Parameters
@@ -140,6 +140,8 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
         Keep a region for every state of the scenario's own closed loop (under the online MPC)
         that lies in the box, however thin (:func:`closed_loop_cover`); the cache key then
         includes what defines that loop (:func:`closed_loop_definition`).
+    executor : optional
+        Where the build's rounds run (:func:`dipctl.mpqp.solve_mpqp`); the same partition.
 
     A cached file is used only after :func:`dipctl.cache_check.check_entry` (structure, the
     scenario's problem, the law at sampled regions); a cache folder that cannot be written
@@ -160,7 +162,7 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
                           problem.lower, problem.upper, problem.c, tol=tol,
                           max_regions=max_regions or reg.max_regions,
                           time_limit=time_limit or reg.time_limit, progress=progress,
-                          cover=cover)
+                          cover=cover, executor=executor)
         stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
         provenance = {
             "scenario": scenario.name,

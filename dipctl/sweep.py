@@ -236,12 +236,15 @@ class _BatchLQR:
 class _BatchEMPC:
     """u0 of the explicit law via FastLaw; the scenario's fallback where it is NaN."""
 
-    def __init__(self, scenario, cache_dir, progress_build=None):
-        from dipctl.explicit import explicit_controller
+    def __init__(self, scenario, cache_dir, progress_build=None, build=None):
+        from dipctl.explicit import controller_from_build, explicit_controller
         from dipctl.fastlaw import FastLaw
 
         kwargs = {"progress": progress_build} if progress_build else {}
-        self.ctrl = explicit_controller(scenario, cache_dir, **kwargs)
+        if build is not None:  # on a dask worker: the partition the client sent
+            self.ctrl = controller_from_build(scenario, build, cache_dir)
+        else:
+            self.ctrl = explicit_controller(scenario, cache_dir, **kwargs)
         self.law = FastLaw.from_partition(self.ctrl.law.partition)
         self.KT = self.ctrl.law.problem.lqr.K.reshape(1, -1).T
         self.outside = None  # (n,) counts, set by reset
@@ -335,10 +338,154 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
     return metrics, traj
 
 
+def _sweep_local(scenario, controllers, X0, psets, n_steps, keep_trajectories, cache_dir,
+                 progress, tick):
+    """Every controller and parameter set in this process, each as one batch of all of X0.
+
+    Returns (metrics, seconds, trajectories) as in :class:`SweepResult`.
+    """
+    n = X0.shape[0]
+    metrics, seconds, trajectories = {}, {}, {} if keep_trajectories else None
+    with threadpool_limits(1):  # small matrices: multi-threaded BLAS only slows them down
+        for name in controllers:
+            start = time.perf_counter()
+            if name == "lqr":
+                from dipctl.design import lqr_gain
+
+                ctrl = _BatchLQR(lqr_gain(scenario))
+            elif name == "empc":
+                ctrl = _BatchEMPC(scenario, cache_dir)
+            else:
+                ctrl = _BatchMPC(scenario)
+            per_set, traj_sets = [], []
+            for params in psets:
+                if hasattr(ctrl, "reset"):
+                    ctrl.reset(n)
+                m, traj = _run_batch(ctrl, X0, params, scenario, n_steps, keep_trajectories,
+                                     progress, tick)
+                m["outside_partition_steps"] = (ctrl.outside.copy() if name == "empc"
+                                                else np.zeros(n, dtype=np.int64))
+                per_set.append(m)
+                traj_sets.append(traj)
+            metrics[name] = {k: np.stack([m[k] for m in per_set]) for k in SWEEP_METRICS}
+            if keep_trajectories:
+                trajectories[name] = (np.stack([t[0] for t in traj_sets]),
+                                      np.stack([t[1] for t in traj_sets]))
+            seconds[name] = time.perf_counter() - start
+    return metrics, seconds, trajectories
+
+
+#: On a dask worker: the controllers of the sweep it last ran a chunk of, ``(token, {name:
+#: controller})``, so that each worker sets a controller up once per sweep (the explicit law's
+#: point location takes seconds on a large partition), not once per chunk.
+_WORKER_CONTROLLERS: list = [None, {}]
+
+
+def _worker_controller(shared, name):
+    if _WORKER_CONTROLLERS[0] != shared["token"]:
+        _WORKER_CONTROLLERS[:] = [shared["token"], {}]  # the previous sweep's are dropped
+    ctrls = _WORKER_CONTROLLERS[1]
+    if name not in ctrls:
+        sc = shared["scenario"]
+        if name == "lqr":
+            ctrls[name] = _BatchLQR(shared["lqr_gain"])
+        elif name == "empc":
+            ctrls[name] = _BatchEMPC(sc, shared["cache_dir"], build=shared["build"])
+        else:
+            ctrls[name] = _BatchMPC(sc)
+    return ctrls[name]
+
+
+def _sweep_chunk(shared, name, set_index, lo, hi):
+    """A dask task: initial states ``lo:hi`` under parameter set ``set_index`` with controller
+    ``name``, as :func:`_sweep_local` runs them (one batch, the same steps).
+
+    Returns (metrics, trajectories or None, seconds).
+    """
+    start = time.perf_counter()
+    with threadpool_limits(1):
+        ctrl = _worker_controller(shared, name)
+        X0 = shared["X0"][lo:hi]
+        if hasattr(ctrl, "reset"):
+            ctrl.reset(hi - lo)
+        m, traj = _run_batch(ctrl, X0, shared["psets"][set_index], shared["scenario"],
+                             shared["n_steps"], shared["keep"], None, None)
+        m["outside_partition_steps"] = (ctrl.outside.copy() if name == "empc"
+                                        else np.zeros(hi - lo, dtype=np.int64))
+    return m, traj, time.perf_counter() - start
+
+
+def _sweep_on_dask(session, scenario, controllers, X0, psets, n_steps, keep_trajectories,
+                   cache_dir, chunk_size, tick):
+    """The sweep on Dask workers: the problem scattered once, then per controller one task per
+    (parameter set, chunk of initial states), results written in place as they come back.
+
+    Every trajectory's arithmetic is row by row (the plant, LQR, the explicit law), so a chunk
+    gives its rows the same bits as the whole batch does (tests/test_dask.py checks it).
+    Controllers run one after the other, so ``seconds`` is each one's wall time, as locally.
+
+    Returns (metrics, seconds, trajectories) as in :class:`SweepResult`.
+    """
+    import uuid
+
+    from dipctl.executor import chunk_size as default_chunk
+    from dipctl.executor import chunks
+
+    n = X0.shape[0]
+    build = None
+    if "empc" in controllers:
+        from dipctl.explicit import build_partition
+
+        build = build_partition(scenario, cache_dir, executor=session)
+    from dipctl.design import lqr_gain
+
+    shared = session.scatter({
+        "token": uuid.uuid4().hex, "scenario": scenario, "X0": X0, "psets": psets,
+        "n_steps": n_steps, "keep": keep_trajectories, "build": build, "cache_dir": cache_dir,
+        "lqr_gain": lqr_gain(scenario) if "lqr" in controllers else None})
+    # About four tasks per worker thread over all parameter sets: fewer leave a worker idle at
+    # the end, more pay the per-task cost (a few ms) for nothing. Chunks of at most 2000 states
+    # keep a task's memory small (and its loss, with a killed worker, cheap to redo).
+    size = min(n, chunk_size or default_chunk(n * len(psets), session.threads, cap=2000))
+    pieces = chunks(n, size)
+    metrics, seconds, trajectories = {}, {}, {} if keep_trajectories else None
+    for name in controllers:
+        start = time.perf_counter()
+        out = {k: None for k in SWEEP_METRICS}
+        traj = ((np.zeros((len(psets), n, n_steps + 1, 6)), np.zeros((len(psets), n, n_steps)))
+                if keep_trajectories else None)
+        tasks = [(shared, name, j, lo, hi) for j in range(len(psets)) for lo, hi in pieces]
+
+        def on_result(i, result, out=out, traj=traj, tasks=tasks):
+            m, tr, _ = result
+            _, _, j, lo, hi = tasks[i]
+            for k in SWEEP_METRICS:
+                if out[k] is None:  # dtypes as the worker made them (bool, float, int64)
+                    out[k] = np.zeros((len(psets), n), dtype=np.asarray(m[k]).dtype)
+                out[k][j, lo:hi] = m[k]
+            if tr is not None:
+                traj[0][j, lo:hi], traj[1][j, lo:hi] = tr
+            if tick is not None:
+                tick((hi - lo) * n_steps)
+
+        def describe(i, tasks=tasks, name=name):
+            _, _, j, lo, hi = tasks[i]
+            x0 = ", ".join(f"{v:.6g}" for v in X0[lo])
+            return (f"sweep of {scenario.name}: {name}, parameter set {j}, initial states "
+                    f"{lo}..{hi - 1} (the first [{x0}])")
+
+        session.stream(_sweep_chunk, tasks, on_result, describe)
+        metrics[name] = out
+        if keep_trajectories:
+            trajectories[name] = traj
+        seconds[name] = time.perf_counter() - start
+    return metrics, seconds, trajectories
+
+
 def sweep(scenario, controllers=("lqr", "empc"), *, grid=None, samples=None, seed=0,
           ranges=None, base=None, param_spread=None, param_sets=8, duration=None,
           map_axes=("cart", "theta1_deg"), bins=20, cache_dir=None, progress=None,
-          keep_trajectories=False) -> SweepResult:
+          keep_trajectories=False, executor=None, chunk_size=None) -> SweepResult:
     """Simulate many initial states (and plant variations) with every controller, batched.
 
     Parameters
@@ -373,6 +520,13 @@ def sweep(scenario, controllers=("lqr", "empc"), *, grid=None, samples=None, see
         ``progress(done, total)`` in trajectory-steps, called every 50 steps.
     keep_trajectories : bool
         Keep every state and input (memory: n_sets × n × steps × 7 floats).
+    executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
+        Where the trajectories run (:mod:`dipctl.executor`): here (default), or on Dask
+        workers as chunks of initial states (per controller and parameter set), streamed back
+        as they complete. The result is the same to the bit; only ``seconds`` differs.
+    chunk_size : int, optional
+        Initial states per Dask task (default: about four tasks per worker thread and
+        parameter set, at most 2000).
 
     Returns
     -------
@@ -408,33 +562,17 @@ def sweep(scenario, controllers=("lqr", "empc"), *, grid=None, samples=None, see
         done[0] = min(total, done[0] + k)
         progress(done[0], total)
 
-    metrics, seconds, trajectories = {}, {}, {} if keep_trajectories else None
-    with threadpool_limits(1):  # small matrices: multi-threaded BLAS only slows them down
-        for name in controllers:
-            start = time.perf_counter()
-            if name == "lqr":
-                from dipctl.design import lqr_gain
+    from dipctl.executor import dask_session, is_local
 
-                ctrl = _BatchLQR(lqr_gain(scenario))
-            elif name == "empc":
-                ctrl = _BatchEMPC(scenario, cache_dir)
-            else:
-                ctrl = _BatchMPC(scenario)
-            per_set, traj_sets = [], []
-            for params in psets:
-                if hasattr(ctrl, "reset"):
-                    ctrl.reset(n)
-                m, traj = _run_batch(ctrl, X0, params, scenario, n_steps, keep_trajectories,
-                                     progress, tick)
-                m["outside_partition_steps"] = (ctrl.outside.copy() if name == "empc"
-                                                else np.zeros(n, dtype=np.int64))
-                per_set.append(m)
-                traj_sets.append(traj)
-            metrics[name] = {k: np.stack([m[k] for m in per_set]) for k in SWEEP_METRICS}
-            if keep_trajectories:
-                trajectories[name] = (np.stack([t[0] for t in traj_sets]),
-                                      np.stack([t[1] for t in traj_sets]))
-            seconds[name] = time.perf_counter() - start
+    if is_local(executor):
+        metrics, seconds, trajectories = _sweep_local(
+            scenario, controllers, X0, psets, n_steps, keep_trajectories, cache_dir, progress,
+            tick)
+    else:
+        with dask_session(executor) as session:
+            metrics, seconds, trajectories = _sweep_on_dask(
+                session, scenario, controllers, X0, psets, n_steps, keep_trajectories,
+                cache_dir, chunk_size, tick if progress is not None else None)
     if progress is not None:
         progress(total, total)
 

@@ -1,23 +1,42 @@
-"""The worker processes of the walk (forked, so that they inherit the task's problem)."""
+"""The worker processes of the walk: forked (so that they inherit the task's problem), or the
+workers of a Dask cluster (:mod:`dipctl.executor`), which get the problem scattered once."""
 
 from __future__ import annotations
+
+import math
+import threading
 
 
 class _Pool:
     """Worker processes for the walk, started on first use (small problems never pay for
     them) by fork, so that they inherit ``_TASK``; ``workers`` 1 runs everything in-process.
+
+    With a Dask ``executor`` the large rounds go to its workers instead (``workers`` is then
+    not used): on first use the problem (``_TASK``) is scattered to every worker once, and each
+    task, a chunk of a round's items, installs it in its worker's ``_TASK`` if that worker does
+    not hold it yet (:func:`_dask_chunk`). Results come back in order, so the walk, and the
+    partition, are the same as with the forked pool.
     """
 
     #: Rounds with fewer candidates than this run in-process.
     MIN_BATCH = 256
+    #: Items per Dask task at most (a task costs a few ms on the scheduler and the network:
+    #: about a hundred candidates' work; fewer, larger tasks balance worse at a round's end).
+    DASK_CHUNK = 512
 
-    def __init__(self, workers):
+    def __init__(self, workers, executor=None):
+        from dipctl.executor import is_local
+
         self.workers = max(1, int(workers))
         self.pool = None
+        self.executor = None if is_local(executor) else executor
+        self.dask = None  # (ExitStack, session, scattered task, token) once started
 
     @property
     def used(self):
-        """Processes the walk ran in: 1 until the workers were started."""
+        """Processes the walk ran in: 1 until the workers were started (Dask: its threads)."""
+        if self.dask is not None:
+            return self.dask[1].threads
         return 1 if self.pool is None else self.workers
 
     def __enter__(self):
@@ -27,9 +46,16 @@ class _Pool:
         if self.pool is not None:
             self.pool.terminate()
             self.pool.join()
+        if self.dask is not None:
+            stack, self.dask = self.dask[0], None
+            stack.close()  # closes a cluster that was started for this build
 
     def map(self, fn, items):
         """``map(fn, items)`` in order, in the workers when the batch is large enough."""
+        if self.executor is not None:
+            if len(items) < self.MIN_BATCH:
+                return map(fn, items)
+            return self._dask_map(fn, items)
         if self.workers == 1 or len(items) < self.MIN_BATCH:
             return map(fn, items)
         if self.pool is None:
@@ -38,3 +64,59 @@ class _Pool:
             self.pool = multiprocessing.get_context("fork").Pool(self.workers)
         chunk = max(1, min(32, len(items) // (4 * self.workers)))
         return self.pool.imap(fn, items, chunksize=chunk)
+
+    def _dask_map(self, fn, items):
+        if self.dask is None:
+            import contextlib
+            import uuid
+
+            from dipctl.executor import dask_session
+            from dipctl.mpqp.walk import _TASK
+
+            stack = contextlib.ExitStack()
+            try:
+                session = stack.enter_context(dask_session(self.executor))
+                token = uuid.uuid4().hex
+                self.dask = (stack, session, session.scatter(dict(_TASK)), token)
+            except BaseException:
+                stack.close()
+                raise
+        _, session, task, token = self.dask
+        size = max(1, min(self.DASK_CHUNK, math.ceil(len(items) / (4 * session.threads))))
+        bounds = [(lo, min(len(items), lo + size)) for lo in range(0, len(items), size)]
+        args = [(task, token, fn, items[lo:hi]) for lo, hi in bounds]
+
+        def describe(i):
+            lo, hi = bounds[i]
+            return (f"region build: {fn.__name__} on items {lo}..{hi - 1} of a round of "
+                    f"{len(items)}")
+
+        for chunk in session.imap(_dask_chunk, args, describe):
+            yield from chunk
+
+
+#: On a Dask worker: the token of the problem installed in ``_TASK``; the lock keeps a worker
+#: with several threads from installing one problem while another thread runs on the last.
+_INSTALLED = [None]
+_LOCK = threading.Lock()
+_BLAS = []
+
+
+def _dask_chunk(task, token, fn, items):
+    """A Dask task: ``[fn(item) for item in items]`` with ``task`` installed as ``_TASK``.
+
+    ``task`` is the scattered problem (the worker holds it: it is not sent with each task).
+    BLAS is held to one thread, as in the build's own process (small matrices).
+    """
+    from threadpoolctl import ThreadpoolController
+
+    from dipctl.mpqp.walk import _TASK
+
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    with _LOCK, _BLAS[0].limit(limits=1):
+        if _INSTALLED[0] != token or not _TASK:
+            _TASK.clear()
+            _TASK.update(task)
+            _INSTALLED[0] = token
+        return [fn(item) for item in items]

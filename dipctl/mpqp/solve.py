@@ -42,6 +42,7 @@ def solve_mpqp(
     workers=None,
     cover=None,
     check_samples=1000,
+    executor=None,
 ):
     r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
 
@@ -85,6 +86,9 @@ def solve_mpqp(
         active set, kept however thin (down to a Chebyshev radius of 1e-9 in the scaled box;
         lower-dimensional regions cannot be kept). ``stats["cover_added"]`` counts them,
         ``stats["cover_missed"]`` the points still in no region.
+    executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
+        Where the exploration's large rounds run (:mod:`dipctl.executor`): the forked pool of
+        ``workers`` (default), or Dask workers (``workers`` unused). The same partition.
 
     Returns
     -------
@@ -117,6 +121,7 @@ def solve_mpqp(
             _default_workers() if workers is None else workers,
             cover,
             check_samples,
+            executor,
         )
 
 
@@ -208,7 +213,7 @@ def _check(H, F, G, W, S, lower, upper, c):
 
 def _solve(
     H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
-    workers, cover=None, check_samples=1000,
+    workers, cover=None, check_samples=1000, executor=None,
 ):
     t0 = time.perf_counter()
     H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
@@ -249,7 +254,7 @@ def _solve(
                                            np.hstack([S, W[:, None]])),
                      rays=np.random.default_rng(12345).standard_normal((_RAYS_PER_DIM * n, n)))
         try:
-            with _Pool(workers) as pool:
+            with _Pool(workers, executor) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
                 _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
                 if cover is not None and len(cover):
