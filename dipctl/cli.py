@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -107,8 +108,29 @@ CacheDirOpt = Annotated[Path | None, typer.Option("--cache-dir",
                                                   help="Cache folder (default ./regions_cache).")]
 
 
+ExecutorOpt = Annotated[str, typer.Option("--executor", help="local (default: this machine) "
+                                          "or dask (docs/distributed.md).")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    "--scheduler", help="With --executor dask: tcp://HOST:PORT of a running scheduler "
+                        "(default: start a local cluster on 127.0.0.1).")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", help="With --executor dask: worker processes of the local cluster "
+                      "(default: the CPUs).")]
+
 _out = stdout_console
 _err = stderr_console
+
+
+@contextmanager
+def _executor(kind, scheduler, workers, as_json):
+    """The session of --executor/--scheduler/--workers (None: local) for one command; a cluster
+    started for it is closed on the way out, Ctrl-C included."""
+    from dipctl.executor import dask_session, executor_from_options
+
+    spec = executor_from_options(kind, scheduler, workers)
+    note = None if as_json else (lambda line: say(_err(), line))
+    with dask_session(spec, on_start=note) as session:
+        yield session
 
 
 def _emit_json(doc: dict) -> None:
@@ -293,6 +315,9 @@ def compare(
     junit: Annotated[Path | None, typer.Option("--junit", help="Write JUnit XML here.")] = None,
     check: Annotated[bool, typer.Option("--check",
                                         help="Exit 3 when an expectation fails.")] = False,
+    executor: ExecutorOpt = "local",
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     as_json: JsonOpt = False,
 ):
     """Run every controller of each scenario, print their metrics and check the expectations.
@@ -303,9 +328,12 @@ def compare(
     from dipctl.compare import compare_document, run_compare
 
     def work():
-        with BuildProgress(not as_json) as bar:
+        with _executor(executor, scheduler, workers, as_json) as session, \
+                BuildProgress(not as_json) as bar, \
+                fraction_progress("scenarios", enabled=not as_json and session is not None) \
+                as done:
             return run_compare(scenarios or [], cache_dir=cache_dir, junit=junit, check=check,
-                               out=out, progress=bar)
+                               out=out, progress=bar, executor=session, task_progress=done)
 
     result = _run(as_json, work)
     if as_json:
@@ -329,7 +357,8 @@ def compare(
 # -- explicit MPC ---------------------------------------------------------------------------
 
 
-def _build(scenario_arg, cache_dir, force, as_json, max_regions=None, time_limit=None):
+def _build(scenario_arg, cache_dir, force, as_json, max_regions=None, time_limit=None,
+           executor=None):
     from dipctl.explicit import build_partition
     from dipctl.mpqp import BuildLimitError
     from dipctl.scenario import load_scenario
@@ -338,7 +367,8 @@ def _build(scenario_arg, cache_dir, force, as_json, max_regions=None, time_limit
     with BuildProgress(not as_json, f"building regions for {sc.name}") as bar:
         try:
             res = build_partition(sc, cache_dir, force=force, progress=bar, on_wait=bar.waiting,
-                                  max_regions=max_regions, time_limit=time_limit)
+                                  max_regions=max_regions, time_limit=time_limit,
+                                  executor=executor)
         except BuildLimitError as exc:
             raise Stopped(str(exc)) from None  # already says "mpQP build stopped: ..."
     if not as_json:
@@ -400,11 +430,18 @@ def build_regions(
                                                     help="Stop beyond this many regions.")] = None,
     time_limit: Annotated[float | None, typer.Option("--time-limit", min=0.001,
                                                      help="Stop after this many seconds.")] = None,
+    executor: ExecutorOpt = "local",
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     as_json: JsonOpt = False,
 ):
     """Compute the explicit MPC's critical regions (or find them in the cache)."""
-    sc, res = _run(as_json, lambda: _build(scenario, cache_dir, force, as_json, max_regions,
-                                           time_limit))
+    def work():
+        with _executor(executor, scheduler, workers, as_json) as session:
+            return _build(scenario, cache_dir, force, as_json, max_regions, time_limit,
+                          session)
+
+    sc, res = _run(as_json, work)
     doc = _build_doc(sc, res)
     if as_json:
         _emit_json(doc)
@@ -542,6 +579,9 @@ def sweep_cmd(
         "--param-spread", help="Also vary masses and lengths by up to ±PCT % (8 draws).")]
     = None,
     cache_dir: CacheDirOpt = None,
+    executor: ExecutorOpt = "local",
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
     as_json: JsonOpt = False,
 ):
     """Simulate many initial states (and plant variations) at once; region of attraction."""
@@ -567,12 +607,14 @@ def sweep_cmd(
             except ValueError as exc:
                 raise InputError(f"--grid: {exc}") from None
         sc = load_scenario(scenario)
-        if "empc" in names:
-            _build(scenario, cache_dir, False, as_json)  # build bar; the sweep then loads it
-        # The bar only on a terminal: piped or captured stderr (CI logs) gets no bar frames.
-        with fraction_progress("sweep", enabled=not as_json) as progress:
-            res = run_sweep(sc, names, grid=grid, samples=samples, seed=seed,
-                            param_spread=param_spread, cache_dir=cache_dir, progress=progress)
+        with _executor(executor, scheduler, workers, as_json) as session:
+            if "empc" in names:  # build bar; the sweep then loads it
+                _build(scenario, cache_dir, False, as_json, executor=session)
+            # The bar only on a terminal: piped or captured stderr (CI logs) gets no bar frames.
+            with fraction_progress("sweep", enabled=not as_json) as progress:
+                res = run_sweep(sc, names, grid=grid, samples=samples, seed=seed,
+                                param_spread=param_spread, cache_dir=cache_dir,
+                                progress=progress, executor=session)
         return sc, res
 
     sc, res = _run(as_json, work)

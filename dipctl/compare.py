@@ -228,7 +228,52 @@ def run_scenario(scenario, cache_dir=None, progress=None) -> ScenarioOutcome:
                            claims=is_study_case(scenario), warnings=warn)
 
 
-def run_comparisons(paths, cache_dir=None, progress=None) -> list[ScenarioOutcome]:
+def run_scenarios(scenarios, cache_dir=None, progress=None, executor=None,
+                  task_progress=None) -> list[ScenarioOutcome]:
+    """:func:`run_scenario` for each scenario, here or each as one task on Dask workers.
+
+    Parameters
+    ----------
+    scenarios : list of Scenario
+    cache_dir, progress
+        See :func:`run_scenario` (``progress``, the build's, only here: a worker's build has
+        no bar).
+    executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
+        Where the scenarios run (:mod:`dipctl.executor`). On Dask each worker builds or loads
+        the explicit partition in ``cache_dir`` as seen from the worker (shared with this
+        process on one machine or a shared file system; the cache's lock lets two workers
+        that need the same partition build it once).
+    task_progress : callable, optional
+        ``task_progress(done, total)`` in scenarios, as each one comes back from Dask.
+
+    Returns
+    -------
+    list of ScenarioOutcome
+        In the order given, whichever finished first.
+    """
+    from dipctl.executor import dask_session, is_local
+
+    if is_local(executor):
+        return [run_scenario(sc, cache_dir, progress) for sc in scenarios]
+    outcomes = [None] * len(scenarios)
+    done = [0]
+
+    def on_result(i, outcome):
+        outcomes[i] = outcome
+        done[0] += 1
+        if task_progress is not None:
+            task_progress(done[0], len(scenarios))
+
+    def describe(i):
+        return f"scenario {scenarios[i].name} ({scenarios[i].source})"
+
+    with dask_session(executor) as session:
+        session.stream(run_scenario, [(sc, cache_dir, None) for sc in scenarios], on_result,
+                       describe)
+    return outcomes
+
+
+def run_comparisons(paths, cache_dir=None, progress=None, executor=None) -> list[ScenarioOutcome]:
     """Expand, validate (all first) and run several scenarios.
 
     Parameters
@@ -238,6 +283,8 @@ def run_comparisons(paths, cache_dir=None, progress=None) -> list[ScenarioOutcom
     cache_dir : path, optional
     progress : callable, optional
         See :func:`run_scenario`.
+    executor : optional
+        See :func:`run_scenarios`.
 
     Returns
     -------
@@ -249,7 +296,7 @@ def run_comparisons(paths, cache_dir=None, progress=None) -> list[ScenarioOutcom
         Before anything runs, when any argument or scenario is invalid.
     """
     scenarios = load_scenarios(expand_scenario_args(paths))
-    return [run_scenario(sc, cache_dir, progress) for sc in scenarios]
+    return run_scenarios(scenarios, cache_dir, progress, executor)
 
 
 
@@ -423,7 +470,8 @@ class Comparison:
 
 
 def run_compare(scenarios: list[str], *, cache_dir=None, junit: Path | None = None,
-                check: bool = False, out: Path | None = None, progress=None) -> Comparison:
+                check: bool = False, out: Path | None = None, progress=None,
+                executor=None, task_progress=None) -> Comparison:
     """``dipctl compare`` without the printing: run several scenarios, write the files.
 
     Every argument and scenario is validated before anything runs, so an input error anywhere
@@ -444,6 +492,9 @@ def run_compare(scenarios: list[str], *, cache_dir=None, junit: Path | None = No
         ``STEM-SCENARIO.SUFFIX``.
     progress : callable, optional
         ``progress(regions, queue, elapsed)`` while a partition is built; may have ``waiting()``.
+    executor, task_progress : optional
+        Run each scenario as a Dask task (:func:`run_scenarios`); the same outcomes, tables,
+        JSON and JUnit (but for the measured times).
 
     Returns
     -------
@@ -459,7 +510,7 @@ def run_compare(scenarios: list[str], *, cache_dir=None, junit: Path | None = No
     check_out(out)
     _check_junit(junit)
     loaded = load_scenarios(expand_scenario_args(scenarios))
-    outcomes = [run_scenario(sc, cache_dir, progress) for sc in loaded]
+    outcomes = run_scenarios(loaded, cache_dir, progress, executor, task_progress)
     written = _write_out(out, outcomes, cache_dir) if out is not None else []
     if junit is not None:
         junit.write_text(junit_xml(outcomes), encoding="utf-8")

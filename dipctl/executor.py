@@ -69,7 +69,7 @@ def is_local(executor) -> bool:
 
 
 def executor_from_options(kind: str, scheduler: str | None = None, workers: int | None = None,
-                          connect_timeout: float = CONNECT_TIMEOUT) -> DaskExecutor | None:
+                          connect_timeout: float | None = None) -> DaskExecutor | None:
     """The executor of the command line's ``--executor/--scheduler/--workers``: None for local.
 
     Raises
@@ -92,7 +92,9 @@ def executor_from_options(kind: str, scheduler: str | None = None, workers: int 
     if scheduler is not None and workers is not None:
         raise InputError("--workers: not with --scheduler (the cluster has its own workers)")
     _require_dask()
-    return DaskExecutor(scheduler=scheduler, workers=workers, connect_timeout=connect_timeout)
+    return DaskExecutor(scheduler=scheduler, workers=workers,
+                        connect_timeout=CONNECT_TIMEOUT if connect_timeout is None
+                        else connect_timeout)
 
 
 def _require_dask() -> None:
