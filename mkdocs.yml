@@ -14,6 +14,7 @@ nav:
   - Reproducing the study: reproduction.md
   - Constraints: constraints.md
   - Using dipctl in CI: ci.md
+  - Beyond one machine (Dask): distributed.md
   - Cache format: cache-format.md
   - Trajectory files: trajectory-format.md
   - Benchmarks: benchmarks.md
