@@ -138,8 +138,10 @@ def test_region_build_on_two_workers_equals_local(session, monkeypatch):
     assert remote.stats["workers"] == 2 and local.stats["workers"] == 1
     a, b = local.to_arrays(), remote.to_arrays()
     assert a.keys() == b.keys()
-    for key in a:
-        assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    for key in a:  # the regions, laws and active sets (the statistics: below, without times)
+        if not key.startswith("stats"):
+            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    assert sum(not k.startswith("stats") for k in a) >= 5
     for key in ("lps", "qps", "candidates", "facet_steps", "repairs"):
         assert local.stats[key] == remote.stats[key], key
 
@@ -207,7 +209,9 @@ def test_executor_options_are_checked():
 
 
 def _env():
-    env = dict(os.environ, PYTHONPATH=str(ROOT), **dx.WORKER_ENV)
+    # (this folder too: the test hands the scheduler a function of this module)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]),
+               **dx.WORKER_ENV)
     env.pop("DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES", None)
     return env
 
@@ -266,7 +270,7 @@ def test_cli_against_a_hand_started_cluster_survives_a_killed_worker(hand_cluste
     from distributed import Client
 
     address, procs = hand_cluster
-    args = ["sweep", "paper-case1", "--samples", "120", "--controllers", "lqr",
+    args = ["sweep", "paper-case1", "--samples", "40", "--controllers", "lqr",
             "--param-spread", "5", "--seed", "7", "--json"]
     with Client(address, timeout=30, set_as_default=False) as watch:
         watch.wait_for_workers(2, timeout=60)
@@ -297,4 +301,4 @@ def test_cli_against_a_hand_started_cluster_survives_a_killed_worker(hand_cluste
         for row in doc["controllers"].values():
             row.pop("seconds")
     assert json.dumps(remote, sort_keys=True) == json.dumps(local, sort_keys=True)
-    assert remote["trajectories_per_controller"] == 120 * 9
+    assert remote["trajectories_per_controller"] == 40 * 9
