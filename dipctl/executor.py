@@ -281,6 +281,26 @@ def dask_session(executor, on_start: Callable[[str], None] | None = None):
         session.close()
 
 
+@contextmanager
+def _workers_ignore_ctrl_c():
+    """SIGINT ignored while the workers are started, so that they inherit that (an ignored
+    signal stays ignored across exec): Ctrl-C at a terminal reaches the whole process group,
+    and each worker would print its own KeyboardInterrupt traceback. dipctl's process gets it,
+    cancels the tasks and closes the cluster. (Ctrl-C is held off for the seconds the start
+    takes.)"""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _open(spec: DaskExecutor) -> DaskSession:
     import logging
 
@@ -295,12 +315,13 @@ def _open(spec: DaskExecutor) -> DaskSession:
                           f"{spec.connect_timeout:g} s ({type(exc).__name__})") from None
         return DaskSession(client)
     bokeh = importlib.util.find_spec("bokeh") is not None
-    cluster = LocalCluster(n_workers=spec.workers or _default_workers(), threads_per_worker=1,
-                           processes=True, host="127.0.0.1",
-                           # (the scheduler's HTTP server runs with or without bokeh: on a
-                           # free loopback port, never the default :8787 on every interface)
-                           dashboard_address="127.0.0.1:0",
-                           silence_logs=logging.ERROR, env=dict(WORKER_ENV))
+    with _workers_ignore_ctrl_c():
+        cluster = LocalCluster(n_workers=spec.workers or _default_workers(), threads_per_worker=1,
+                               processes=True, host="127.0.0.1",
+                               # (the scheduler's HTTP server runs with or without bokeh: on a
+                               # free loopback port, never the default :8787 on all interfaces)
+                               dashboard_address="127.0.0.1:0",
+                               silence_logs=logging.ERROR, env=dict(WORKER_ENV))
     try:
         client = Client(cluster, timeout=spec.connect_timeout, set_as_default=False)
     except BaseException:
