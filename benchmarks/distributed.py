@@ -20,6 +20,7 @@ Timings on a shared machine are noisy: read the ratios, which come from one run.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -66,11 +67,16 @@ def main(argv=None):
     if "empc" in names:
         build_partition(sc, args.cache_dir)  # built (or loaded) before any clock runs
     rows = []
+
+    def note(row):  # as it goes (a long run shows where it is), and in the table at the end
+        rows.append(row)
+        print(f"  ... {row[0]}: {row[1]:.4g}", file=sys.stderr, flush=True)
+
     t = time.perf_counter()
     local = sweep(sc, names, **kw)
     t_local = time.perf_counter() - t
     trajectories = args.samples * (args.param_sets + 1)
-    rows.append(("sweep, local executor", t_local, "", ""))
+    note(("sweep, local executor", t_local, "", ""))
     timing = {}
     for workers in (1, 2):
         with dx.dask_session(dx.DaskExecutor(workers=workers)) as session:
@@ -79,11 +85,11 @@ def main(argv=None):
             res = sweep(sc, names, executor=session, **kw)
             timing[workers] = time.perf_counter() - t
             same = "identical" if _same(local, res) else "DIFFERENT"
-            rows.append((f"sweep, dask {workers} worker{'s' * (workers > 1)}", timing[workers],
+            note((f"sweep, dask {workers} worker{'s' * (workers > 1)}", timing[workers],
                          f"{t_local / timing[workers]:.2f}x local", same))
-            rows.append((f"  per-task overhead ({workers} worker{'s' * (workers > 1)})",
+            note((f"  per-task overhead ({workers} worker{'s' * (workers > 1)})",
                          overhead, "", f"{args.overhead_tasks} empty tasks"))
-    rows.append(("  dask 2 workers vs 1", timing[1] / timing[2], "speed-up", ""))
+    note(("  dask 2 workers vs 1", timing[1] / timing[2], "speed-up", ""))
 
     if not args.skip_build:
         import tempfile
@@ -107,8 +113,8 @@ def main(argv=None):
         pa, pb = forked.partition.to_arrays(), on_dask.partition.to_arrays()
         same = all(np.array_equal(np.asarray(pa[k]), np.asarray(pb[k])) for k in pa)
         n = forked.partition.n_regions
-        rows.append((f"build {args.build} ({n} regions), forked pool of 2", t_forked, "", ""))
-        rows.append((f"build {args.build}, dask 2 workers", t_dask,
+        note((f"build {args.build} ({n} regions), forked pool of 2", t_forked, "", ""))
+        note((f"build {args.build}, dask 2 workers", t_dask,
                      f"{t_forked / t_dask:.2f}x forked", "identical" if same else "DIFFERENT"))
 
     print(f"sweep: {args.scenario}, {trajectories} trajectories per controller "
