@@ -22,13 +22,19 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
-import numpy as np
+# This file has the name of the dask package: run as a script, its folder would come first
+# on the import path and `import distributed` would find this file.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-from dipctl import executor as dx
-from dipctl.explicit import build_partition
-from dipctl.scenario import load_scenario
-from dipctl.sweep import SWEEP_METRICS, sweep
+import numpy as np  # noqa: E402
+
+from dipctl import executor as dx  # noqa: E402
+from dipctl.explicit import build_partition  # noqa: E402
+from dipctl.scenario import load_scenario  # noqa: E402
+from dipctl.sweep import SWEEP_METRICS, sweep  # noqa: E402
 
 
 def _noop(i):
