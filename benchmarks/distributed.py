@@ -117,7 +117,9 @@ def main(argv=None):
                 on_dask = build_partition(bsc, b, force=True, executor=session)
                 t_dask = time.perf_counter() - t
         pa, pb = forked.partition.to_arrays(), on_dask.partition.to_arrays()
-        same = all(np.array_equal(np.asarray(pa[k]), np.asarray(pb[k])) for k in pa)
+        # the regions, laws and active sets (not the build's statistics: its times, workers)
+        same = all(np.array_equal(np.asarray(pa[k]), np.asarray(pb[k])) for k in pa
+                   if not k.startswith("stats"))
         n = forked.partition.n_regions
         note((f"build {args.build} ({n} regions), forked pool of 2", t_forked, "", ""))
         note((f"build {args.build}, dask 2 workers", t_dask,
