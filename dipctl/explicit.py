@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import json
+import re
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +19,7 @@ import numpy as np
 from dipctl import cache
 from dipctl.design import MPCProblem, mpc_problem, soft_problem, soft_scenario
 from dipctl.fastlaw import FastLaw
-from dipctl.mpqp import Partition, solve_mpqp
+from dipctl.mpqp import BuildLimitError, Partition, solve_mpqp
 
 
 def problem_arrays(problem: MPCProblem) -> dict:
@@ -40,10 +42,12 @@ def partition_settings(problem: MPCProblem, tol: float, cover: dict | None = Non
 
 def closed_loop_definition(scenario) -> dict:
     """The numbers that fix a scenario's closed loop besides its QP (for the cache key): plant,
-    sample time, initial state, disturbances, duration, sub-steps, the soft penalty."""
+    sample time, initial state, disturbances, duration, sub-steps, the soft penalty; and, only
+    where a scenario gives them (so the keys of the others do not change), the pushes, the true
+    plant and the measurement (noise, seed, estimator)."""
     import dataclasses
 
-    return {
+    out = {
         "plant": {k: (v if isinstance(v, str) else float(v))
                   for k, v in dataclasses.asdict(scenario.plant_parameters()).items()},
         "sample_time": float(scenario.sample_time),
@@ -54,6 +58,22 @@ def closed_loop_definition(scenario) -> dict:
         "substeps": int(scenario.simulation.substeps),
         "soft_penalty": float(scenario.mpc.soft_penalty),
     }
+    loads = scenario.disturbance_loads()
+    if loads:
+        out["loads"] = [dataclasses.asdict(load) for load in loads]
+    if scenario.true_plant_parameters() != scenario.plant_parameters():
+        out["true_plant"] = {k: (v if isinstance(v, str) else float(v)) for k, v in
+                             dataclasses.asdict(scenario.true_plant_parameters()).items()}
+    meas = scenario.measurement
+    if meas.estimator != "true_state":
+        out["measurement"] = {"states": list(meas.states), "noise": meas.noise_std().tolist(),
+                              "seed": int(meas.seed), "estimator": meas.estimator,
+                              "process_noise": float(meas.process_noise)}
+    # (only when set: a scenario without a schedule keeps the key it always had)
+    if scenario.simulation.setpoints:
+        out["setpoints"] = [[float(sp.time), float(sp.cart)]
+                            for sp in scenario.simulation.setpoints]
+    return out
 
 
 def box_warnings(scenario) -> list[str]:
@@ -79,6 +99,11 @@ def box_warnings(scenario) -> list[str]:
         # (components the event does not set are taken from x0: only the set ones are judged)
         out += outside(np.where([j in sets for j in range(len(y))], y, np.clip(y, lower, upper)),
                        f"the disturbance at t = {t:g} s")
+    if scenario.tracks_setpoints() and scenario.mpc.cart_bounds is not None:
+        lo, hi = scenario.setpoint_range()
+        out += [f"{scenario.name}: the setpoint {sp.cart:g} m at t = {sp.time:g} s lies outside "
+                f"regions.box.setpoint [{lo:g}, {hi:g}]: the explicit law's fallback acts there"
+                for sp in scenario.simulation.setpoints if not lo <= sp.cart <= hi]
     return out
 
 
@@ -86,11 +111,32 @@ def box_warnings(scenario) -> list[str]:
 COVER_MAX_STEPS = 20_000
 
 
-def closed_loop_cover(scenario):
-    """The states of the scenario's closed loop under the online MPC, (n, 6): the partition
+@dataclass
+class _Deadline:
+    """A controller that raises :class:`BuildLimitError` once ``check()`` says the build's
+    time is up, and otherwise answers as ``ctrl`` does (the cover's closed-loop run is part of
+    the build: a time limit must stop it too)."""
+
+    ctrl: object
+    check: object
+
+    def reset(self):
+        self.ctrl.reset()
+
+    def evaluate(self, x, **context):
+        self.check()
+        return self.ctrl.evaluate(x, **context)
+
+
+def closed_loop_cover(scenario, check=None):
+    """The parameters (states, with the setpoint and previous input where the law has them)
+    of the scenario's closed loop under the online MPC, (n, n_theta): the partition
     keeps a region for each one in its box however thin (:func:`dipctl.mpqp.solve_mpqp`'s
     ``cover``), so that the explicit MPC's own closed loop never needs its fallback. With the
-    exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states."""
+    exact fallback the explicit MPC's trajectory is the online MPC's, so these are its states.
+
+    ``check()``, if given, is called before each step (it raises at the build's time limit).
+    """
     from dipctl.closed_loop import run
     from dipctl.controllers import online_mpc
 
@@ -100,7 +146,20 @@ def closed_loop_cover(scenario):
     if scenario.simulation.duration > limit:
         scenario = scenario.model_copy(update={"simulation": scenario.simulation.model_copy(
             update={"duration": limit})})
-    return run(scenario, online_mpc(scenario)).x[:-1]
+    ctrl = online_mpc(scenario)
+    result = run(scenario, ctrl if check is None else _Deadline(ctrl, check))
+    return loop_parameters(ctrl.problem, result)
+
+
+def loop_parameters(problem, result):
+    """The QP parameter at each control step of a closed-loop run, (n, n_theta): the state the
+    controller was given (the estimate, with an estimator), the setpoint then in force and the
+    input applied one step before (0 before the first)."""
+    n = result.u.size
+    reference = (np.zeros(n) if getattr(result, "setpoint", None) is None
+                 else result.setpoint[:n])
+    u_prev = np.r_[0.0, result.u[:-1]] if n else np.zeros(0)
+    return problem.parameter(result.controller_states[:n], reference, u_prev).reshape(n, -1)
 
 
 @dataclass(frozen=True)
@@ -157,12 +216,29 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
     cache_dir = Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()
 
     def build():
-        cover = closed_loop_cover(scenario) if cover_closed_loop else None
-        part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
-                          problem.lower, problem.upper, problem.c, tol=tol,
-                          max_regions=max_regions or reg.max_regions,
-                          time_limit=time_limit or reg.time_limit, progress=progress,
-                          cover=cover, executor=executor)
+        # The time limit holds for the whole build: the closed-loop run for the cover included.
+        limit = float(time_limit or reg.time_limit)
+        start = time.perf_counter()
+
+        def check():
+            if time.perf_counter() - start > limit:
+                raise BuildLimitError(f"mpQP build stopped at the time limit of {limit:g} s "
+                                      "in the closed-loop run for the cover (no region yet)")
+
+        cover = closed_loop_cover(scenario, check) if cover_closed_loop else None
+        spent = time.perf_counter() - start
+        try:
+            part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
+                              problem.lower, problem.upper, problem.c, tol=tol,
+                              max_regions=max_regions or reg.max_regions,
+                              time_limit=limit - spent, progress=progress, cover=cover,
+                              executor=executor)
+        except BuildLimitError as exc:
+            if not spent or "time limit" not in str(exc):
+                raise
+            said = re.sub(r"time limit of \S+ s", f"time limit of {limit:g} s", str(exc), count=1)
+            raise BuildLimitError(f"{said} (the closed-loop run for the cover took "
+                                  f"{spent:.1f} s of it)") from None
         stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
         provenance = {
             "scenario": scenario.name,
@@ -263,12 +339,18 @@ class ExplicitMPC:
         """Fallback steps where the hard QP was infeasible (known with ``fallback="mpc"``)."""
         return 0 if self.online is None else int(self.online.infeasible)
 
+    @property
+    def terminal_facets(self) -> int | None:
+        """Facets of the QP's terminal set (``mpc.terminal_set``), None without one."""
+        return self.law.problem.terminal_facets
+
     def reset(self) -> None:
         self.outside_partition_steps = 0
         if self.online is not None:
             self.online.reset()
 
     def _fallback(self, x):
+        """The fallback's input at one parameter x (n_theta,)."""
         if self.fallback == "mpc":
             if self.online is None:
                 self.online = online_fallback(self.law.problem, None)
@@ -283,9 +365,21 @@ class ExplicitMPC:
             i = self.law.fast.nearest(x)
             if i >= 0:  # (-1: an empty partition)
                 return (p.law_F[i] @ x + p.law_g[i])[:1]
-        return -(self.law.problem.lqr.K @ x)
+        return -(self.law.problem.lqr.K @ x[:6])
 
-    def evaluate(self, x):
+    def evaluate(self, x, reference=0.0, u_prev=0.0):
+        """u0 at state(s) x (6,) or (n, 6), cart setpoint ``reference`` (m) and previous input
+        ``u_prev`` (N) (floats or one per state): the law at the QP's parameter
+        (:meth:`~dipctl.design.MPCProblem.parameter`), the fallback outside the partition."""
+        problem = self.law.problem
+        if problem.has_setpoint or problem.has_previous_input or np.any(
+                np.asarray(reference) != 0):
+            x = problem.parameter(x, reference, u_prev)
+        return self.evaluate_parameter(x)
+
+    def evaluate_parameter(self, x):
+        """u0 at the QP's parameter(s) theta (n_theta,) or (n, n_theta) (the state itself for
+        the regulation problem)."""
         if type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64:
             # The closed loop's path: one state, no conversions (a few µs in all).
             u = self.law.fast.u0(x if x.flags.c_contiguous else np.ascontiguousarray(x))
@@ -295,7 +389,7 @@ class ExplicitMPC:
             return self._fallback(x)
         x = np.asarray(x, float)
         if x.ndim == 1:
-            return self.evaluate(np.ascontiguousarray(x))
+            return self.evaluate_parameter(np.ascontiguousarray(x))
         u = self.law.evaluate(x)
         bad = np.isnan(u[:, 0])
         if bad.any():

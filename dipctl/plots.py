@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FORMATS", "active_set_label", "figure_bytes", "partition_figure",
-           "response_figure", "save", "sweep_figure"]
+           "response_figure", "robustness_figure", "save", "sweep_figure"]
 
 #: File suffixes :func:`save` writes.
 FORMATS = (".png", ".svg")
@@ -46,6 +46,8 @@ SHORT_NAMES = ("cart", "θ1", "θ2", "ẋ", "θ̇1", "θ̇2")
 SHORT_UNITS = (" m", "°", "°", " m/s", "°/s", "°/s")
 #: Display factor per state component (angles in degrees).
 DISPLAY = (1.0, 180 / math.pi, 180 / math.pi, 1.0, 180 / math.pi, 180 / math.pi)
+#: The law's parameters past the state (MPCProblem.parameter_names): short name, unit, factor.
+EXTRA_PARAMETERS = {"setpoint": ("r", " m", 1.0), "previous_input": ("u_prev", " N", 1.0)}
 SETTLING_FRACTION = 0.02
 SLACK_LABELS = {"eps >= 0": "slack 0"}
 
@@ -97,17 +99,24 @@ def active_set_label(active_row, row_labels) -> str:
     return ", ".join(names) if names else "unconstrained"
 
 
-def _fixed_text(section) -> str:
+def _fixed_text(section, parameter_names=None) -> str:
+    """The fixed components of a section, e.g. ``ẋ = 0 m/s, r = 0.1 m``; past the six states
+    the names come from ``parameter_names`` (``MPCProblem.parameter_names``)."""
     parts = []
     for k, v in enumerate(section.at):
         if k in section.plane:
             continue
-        parts.append(f"{SHORT_NAMES[k]} = {v * DISPLAY[k]:.3g}{SHORT_UNITS[k]}")
+        if k < len(SHORT_NAMES):
+            name, unit, factor = SHORT_NAMES[k], SHORT_UNITS[k], DISPLAY[k]
+        else:
+            extra = parameter_names[k] if parameter_names and k < len(parameter_names) else ""
+            name, unit, factor = EXTRA_PARAMETERS.get(extra, (f"θ{k}", "", 1.0))
+        parts.append(f"{name} = {v * factor:.3g}{unit}")
     return ", ".join(parts)
 
 
 def partition_figure(sections, row_labels, *, titles=None, color: str = "active", law=None,
-                     input_bounds=None, suptitle: str | None = None):
+                     input_bounds=None, suptitle: str | None = None, parameter_names=None):
     """Sections of a partition side by side: filled by active set (with a key) or by u0.
 
     Parameters
@@ -124,6 +133,9 @@ def partition_figure(sections, row_labels, *, titles=None, color: str = "active"
         For ``color="u0"``: ``law_F``, ``law_g`` of each region.
     input_bounds : (float, float), optional
         The colour range of u0 (default: its range in the sections).
+    parameter_names : sequence of str, optional
+        ``MPCProblem.parameter_names``: names the fixed components past the six states
+        (setpoint, previous input) in the subtitles.
     """
     if color not in ("active", "u0"):
         raise ValueError(f"color must be 'active' or 'u0', got {color!r}")
@@ -177,8 +189,9 @@ def partition_figure(sections, row_labels, *, titles=None, color: str = "active"
         ax.set_ylabel(AXIS_LABELS[s.plane[1]])
         n_sets = len({tuple(np.flatnonzero(r)) for r in s.active})
         head = title or ""
-        sub = (f"{len(s.polygons)} regions cut, {n_sets} active sets\nat {_fixed_text(s)}"
-               if s.in_box else f"the point is outside the box:\n{_fixed_text(s)}")
+        fixed = _fixed_text(s, parameter_names)
+        sub = (f"{len(s.polygons)} regions cut, {n_sets} active sets\nat {fixed}"
+               if s.in_box else f"the point is outside the box:\n{fixed}")
         ax.set_title(f"{head}\n{sub}" if head else sub, fontsize=8)
     handles = []
     if color == "active":
@@ -492,17 +505,153 @@ def sweep_figure(doc: dict):
 def scenario_response_figure(scenario, runs: dict, law=None, marks=(), title: str | None = None):
     """:func:`response_figure` with the scenario's bounds, disturbances and (given the
     explicit law) the explicit MPC's region per step."""
+    from dipctl.explicit import loop_parameters
     from dipctl.io import explicit_trace
 
-    events = [t for t, _ in scenario.disturbance_events()]
+    events = sorted(float(d.time) for d in scenario.simulation.disturbances)
     regions = None
     if law is not None and "empc" in runs:
-        regions = explicit_trace(law, runs["empc"].x[:-1])[0]
+        # (the law's parameters at the states it was evaluated at: with an estimator, the
+        # estimates; with the setpoint and previous input where the law has them)
+        regions = explicit_trace(law, loop_parameters(law.problem, runs["empc"]))[0]
     return response_figure(
         runs, title=title or f"{scenario.name}: closed loop on the nonlinear plant",
         cart_limits=tuple(scenario.mpc.cart_bounds or (-0.5, 0.5)),
         input_bounds=scenario.input_bounds(), events=events,
-        window_start=events[-1] if events else 0.0, regions=regions, marks=marks)
+        window_start=scenario.last_disturbance_time(), regions=regions, marks=marks)
+
+
+def robustness_figure(scenario, runs: dict, nominal: dict, title: str | None = None):
+    """What the scenario's noise, estimator and model mismatch do to each controller.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario run (its pushes are shaded).
+    runs : dict name -> SimulationResult
+        The scenario's runs (true states solid).
+    nominal : dict name -> SimulationResult
+        The same scenario with the true state fed back and the true plant equal to the model
+        (the pushes alone): thin dotted lines in the same colours.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib Figure
+        Cart (m), θ1, θ2 (deg), u (N), and the estimate's error in θ1 (deg) per controller
+        (``x_est - x``; absent without an estimator).
+    """
+    plt = _pyplot()
+    from matplotlib.patches import Patch
+
+    fig, axes = plt.subplots(5, 1, figsize=(7.5, 9.5), sharex=True, layout="constrained")
+    labels = ("cart (m)", "θ1 (deg)", "θ2 (deg)", "u (N)", "θ1 estimate\nerror (deg)")
+    handles = []
+    for name, run in runs.items():
+        style = LINE_STYLES.get(name, {"color": "#009E73", "lw": 1.3, "ls": "-"})
+        colour = style["color"]
+        # Thin solid lines here (not the response figure's wide/dashed pair): the runs with
+        # noise differ visibly, and the explicit and online MPC still lie on each other.
+        kw = {"color": colour, "lw": 1.1 if name != "mpc" else 2.6,
+              "alpha": 0.55 if name == "mpc" else 1.0, "ls": style.get("ls", "-")}
+        for k in range(3):
+            axes[k].plot(run.t, run.x[:, k] * DISPLAY[k], **kw)
+        axes[3].step(run.t[:-1], run.u, where="post", **kw)
+        if run.x_est is not None:
+            axes[4].plot(run.t[:-1], np.degrees(run.x_est[:, 1] - run.x[:-1, 1]), **kw)
+        handles.append(plt.Line2D([], [], label=f"{LABELS.get(name, name)}", **kw))
+        ref = nominal.get(name)
+        if ref is not None:
+            for k in range(3):
+                axes[k].plot(ref.t, ref.x[:, k] * DISPLAY[k], color=colour, lw=1.0,
+                             ls=(0, (1, 1.5)), zorder=5)
+    if nominal:
+        handles.append(plt.Line2D([], [], color="#555555", lw=1.0, ls=(0, (1, 1.5)),
+                                  label="the push alone (true state, model = plant)"))
+    for load in scenario.disturbance_loads():
+        for ax in axes:
+            ax.axvspan(load.start, load.end, color="#CC3311", alpha=0.15, lw=0, zorder=0)
+    if scenario.disturbance_loads():
+        handles.append(Patch(facecolor="#CC3311", alpha=0.3, label="push (force/torque)"))
+    for t_event, _ in scenario.disturbance_events():
+        for ax in axes:
+            ax.axvline(t_event, color="#555555", ls="--", lw=1.0)
+    meas = scenario.measurement
+    std = dict(zip(meas.measured_indices(), meas.noise_std(), strict=True))
+    if std.get(1):
+        band = math.degrees(std[1])
+        axes[4].axhspan(-band, band, color="#777777", alpha=0.2, lw=0, zorder=0)
+        handles.append(Patch(facecolor="#777777", alpha=0.3,
+                             label=f"±1σ of the θ1 measurement ({band:.2g}°)"))
+    for ax, label in zip(axes, labels, strict=True):
+        ax.axhline(0.0, color="#555555", lw=0.6, zorder=1)
+        ax.grid(True, alpha=0.3)
+        ax.set_ylabel(label)
+    axes[-1].set_xlabel("t (s)")
+    what = []
+    if meas.estimator != "true_state":
+        what.append(f"{meas.estimator} estimate from " + ", ".join(meas.states))
+    if scenario.true_plant is not None and scenario.true_plant.given():
+        what.append("true plant: " + ", ".join(f"{k} {v:g}" if not isinstance(v, str)
+                                               else f"{k} {v}"
+                                               for k, v in scenario.true_plant.given().items()))
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, fontsize=7,
+               frameon=False)
+    fig.suptitle(title or f"{scenario.name}: robustness" + (f"\n({'; '.join(what)})"
+                                                            if what else ""), fontsize=9)
+    return fig
+
+
+def tracking_figure(runs: dict, *, title: str = "", rate_bound=None, cart_limits=None):
+    """Setpoint tracking: the cart and its setpoint, the tracking error, and the input's step
+    |u_k - u_(k-1)| against the rate limit, for each controller.
+
+    Parameters
+    ----------
+    runs : dict name -> SimulationResult
+        Each with ``setpoint`` (n+1,), m.
+    title : str
+    rate_bound : float, optional
+        du_max, N per step (dotted line).
+    cart_limits : (float, float), optional
+        Drawn when the cart comes near them.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True, layout="constrained")
+    ref = next(iter(runs.values()))
+    axes[0].step(ref.t, ref.setpoint, where="post", color="#BBBBBB", lw=2.5, label="setpoint",
+                 zorder=1)
+    for name, run in runs.items():
+        kw = dict(LINE_STYLES.get(name, {"color": "#009E73", "lw": 1.3, "ls": "-"}))
+        kw["label"] = LABELS.get(name, name)
+        axes[0].plot(run.t, run.x[:, 0], **kw)
+        axes[1].plot(run.t, 1e3 * (run.x[:, 0] - run.setpoint), **kw)
+        du = np.abs(np.diff(np.r_[0.0, run.u]))
+        axes[2].plot(run.t[:-1], du, **kw)
+    if cart_limits is not None:
+        peak = max(np.abs(r.x[:, 0]).max() for r in runs.values())
+        for lim in cart_limits:
+            if _near(peak, abs(lim)):
+                axes[0].axhline(lim, color=EDGE_COLOUR, ls=":", lw=1)
+    if rate_bound is not None:
+        axes[2].axhline(rate_bound, color=EDGE_COLOUR, ls=":", lw=1,
+                        label=f"rate limit {rate_bound:g} N/step")
+    axes[0].set_ylabel("cart (m)")
+    axes[1].set_ylabel("cart − setpoint (mm)")
+    axes[2].set_ylabel("|u_k − u_k−1| (N)")
+    axes[2].set_xlabel("t (s)")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[2].legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def scenario_tracking_figure(scenario, runs: dict, title: str | None = None):
+    """:func:`tracking_figure` with the scenario's rate limit and cart bounds."""
+    return tracking_figure(runs, title=title or f"{scenario.name}: cart setpoint tracking",
+                           rate_bound=scenario.mpc.input_rate_bound,
+                           cart_limits=tuple(scenario.mpc.cart_bounds or (-0.5, 0.5)))
 
 
 def scenario_partition_figure(name: str, partition, problem, planes=((0, 1),), at=None,
@@ -514,6 +663,7 @@ def scenario_partition_figure(name: str, partition, problem, planes=((0, 1),), a
     bounds = scenario.input_bounds() if scenario is not None else None
     return partition_figure(sections, problem.row_labels, color=color, law=partition,
                             input_bounds=bounds,
+                            parameter_names=getattr(problem, "parameter_names", None),
                             suptitle=f"{name}: exact sections of the {partition.n_regions}-region "
                                      "partition")
 
