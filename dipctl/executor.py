@@ -185,9 +185,12 @@ class DaskSession:
             raise
 
     def imap(self, fn: Callable, arguments: Sequence[tuple], describe: Callable[[int], str],
-             window: int | None = None) -> Iterator:
+             window: int | None = None, on_wait: Callable | None = None,
+             tick: float = 0.2) -> Iterator:
         """``fn(*arguments[i])`` on the workers, yielded in the order of ``arguments``; at
-        most ``window`` tasks ahead of the one yielded (default four per worker thread)."""
+        most ``window`` tasks ahead of the one yielded (default four per worker thread).
+        ``on_wait()`` is called every ``tick`` s while a result is awaited (a time limit
+        raises out of it; the tasks in flight are then cancelled)."""
         window = window or 4 * self.threads
         futures = []
         try:
@@ -195,17 +198,24 @@ class DaskSession:
                 futures.append(self.client.submit(fn, *args, pure=False, retries=0))
                 if len(futures) > window:
                     j = i - len(futures) + 1
-                    yield self._result(futures.pop(0), describe(j))
+                    yield self._result(futures.pop(0), describe(j), on_wait, tick)
             j = len(arguments) - len(futures)
             while futures:
-                yield self._result(futures.pop(0), describe(j))
+                yield self._result(futures.pop(0), describe(j), on_wait, tick)
                 j += 1
         finally:  # also on GeneratorExit or Ctrl-C: nothing is left running
             if futures:
                 self.client.cancel(futures)
 
     @staticmethod
-    def _result(fut, what: str):
+    def _result(fut, what: str, on_wait=None, tick: float = 0.2):
+        while on_wait is not None and not fut.done():
+            try:
+                fut.result(timeout=tick)
+            except TimeoutError:
+                on_wait()  # (out here: what it raises, a time limit, is not the task's)
+            except Exception:  # noqa: BLE001 (the task's own failure: reported below)
+                break
         try:
             return fut.result()
         except Exception as exc:  # the worker's exception (or KilledWorker), re-raised here

@@ -70,8 +70,12 @@ __all__ = [
     "Box",
     "Regions",
     "Disturbance",
+    "LinkTorques",
     "Simulation",
     "StateValues",
+    "NoiseValues",
+    "Measurement",
+    "TruePlant",
 ]
 
 
@@ -506,6 +510,8 @@ class StateValues(_Model):
                 problems.append(((key,), f"must be > 0 (got {value:g})"))
             elif self.value_rule == "positive" and not si >= 1e-6:
                 problems.append(((key,), f"must be >= 1e-06 in SI units (got {value:g})"))
+            elif self.value_rule == "noise" and not value >= 0:
+                problems.append(((key,), f"must be >= 0 (a standard deviation), got {value:g}"))
             elif self.value_rule == "share":
                 if key in DEGREE_KEYS:
                     rad = DEGREE_KEYS[key]
@@ -541,6 +547,12 @@ class PositiveStateValues(StateValues):
     """State values that must all be > 0 (largest acceptable values for Bryson's rule)."""
 
     value_rule: ClassVar[str] = "positive"
+
+
+class NoiseValues(StateValues):
+    """Standard deviations (>= 0) of the measurement noise per state component (SI or _deg)."""
+
+    value_rule: ClassVar[str] = "noise"
 
 
 class ShareValues(StateValues):
@@ -770,6 +782,17 @@ class MPC(_Model):
     soft_penalty: _between(0.0, 1e12, open_low=True) = Field(
         1.0e4, description="exact-penalty weight of the slack of a soft cart bound, > 0, <= 1e12"
     )
+    input_rate_bound: _between(0.0, 1e6, open_low=True) | None = Field(
+        None, description="null, or du_max (N per step): |u_k - u_(k-1)| <= du_max on the Nu "
+        "free moves, u_(-1) the input applied at the previous sample (0 before the first)"
+    )
+    terminal_weight: Literal["dare", "q"] = Field(
+        "dare", description="terminal weight P: the DARE solution (the LQR's cost-to-go), or Q"
+    )
+    terminal_set: Literal["none", "lqr_admissible"] = Field(
+        "none", description="none, or x_N in the maximal output-admissible set of the LQR "
+        "closed loop under the input (and cart) bounds (Gilbert and Tan 1991)"
+    )
 
     @field_validator("control_horizon")
     @classmethod
@@ -846,13 +869,29 @@ class Box(_Model):
     theta2_deg: BoxInterval | None = Field(None, description="theta2 in degrees")
     theta1_rate_deg: BoxInterval | None = Field(None, description="theta1 rate in deg/s")
     theta2_rate_deg: BoxInterval | None = Field(None, description="theta2 rate in deg/s")
+    setpoint: Interval | None = Field(
+        None, description="[lo, hi] cart setpoints (m) the partition serves, when the setpoint "
+        "is a parameter of the law (setpoints and a cart bound); default the cart bound range")
+    previous_input: Interval | None = Field(
+        None, description="[lo, hi] previous inputs (N) the partition serves, when the previous "
+        "input is a parameter (input_rate_bound); default the input bounds")
+
+    #: Fields that are not state components (parameters of the law besides the state).
+    PARAMETER_KEYS: ClassVar[tuple[str, ...]] = ("setpoint", "previous_input")
 
     @model_validator(mode="after")
     def _check_box(self):
         problems = _degree_conflicts(self)
+        for key in self.PARAMETER_KEYS:
+            interval = getattr(self, key)
+            if interval is not None and not max(abs(interval[0]), abs(interval[1])) <= 1e6:
+                problems.append(((key,), f"must be within ±1e6, got {list(interval)}"))
+            elif interval is not None and not interval[0] < interval[1]:
+                problems.append(((key,), f"lower {interval[0]:g} must be < upper "
+                                 f"{interval[1]:g}"))
         for key in type(self).model_fields:
             interval = getattr(self, key)
-            if interval is None:
+            if interval is None or key in self.PARAMETER_KEYS:
                 continue
             lower, upper = interval
             scale = math.radians(1.0) if key in DEGREE_KEYS else 1.0
@@ -875,7 +914,7 @@ class Box(_Model):
         upper = np.array([DEFAULT_BOX[name] for name in STATE_NAMES])
         for key in type(self).model_fields:
             interval = getattr(self, key)
-            if interval is None:
+            if interval is None or key in self.PARAMETER_KEYS:
                 continue
             if key in DEGREE_KEYS:
                 index = _STATE_INDEX[DEGREE_KEYS[key]]
@@ -907,17 +946,61 @@ class Regions(_Model):
     )
 
 
+#: Couples on the links (N m): the same range as the forces.
+Torque = _between(-1e6, 1e6)
+#: How long a force or couple is held (s): from a tap to any run.
+HoldTime = _between(0.0, 1e6, open_low=True)
+
+
+class LinkTorques(_Model):
+    """External couples on the links (N m), each on its own link's absolute angle."""
+
+    theta1: Torque | None = Field(None, description="couple on the lower link (N m), +theta1")
+    theta2: Torque | None = Field(None, description="couple on the upper link (N m), +theta2")
+
+
 class Disturbance(_Model):
-    """At ``time``, set the listed state components to the given values (study case 4)."""
+    """One disturbance: set state components at ``time`` (study case 4), or push.
+
+    ``{time, set}`` overwrites the listed state components at ``time``. ``{time, force,
+    duration}`` holds a force on the cart and ``{time, torque, duration}`` couples on the links
+    (both may be given in one entry) over ``[time, time + duration)``, inside the integration
+    (switched at the exact instants, also within a sample).
+    """
 
     time: NonNegativeReal = Field(description="when (s), 0 <= time <= simulation.duration")
-    set: StateValues = Field(description="state components and the values they are set to")
+    set: StateValues | None = Field(
+        None, description="state components and the values they are set to")
+    force: Force | None = Field(
+        None, description="force on the cart (N), held for duration, within ±1e6")
+    torque: LinkTorques | None = Field(
+        None, description="couples on the links (N m), held for duration, within ±1e6")
+    duration: HoldTime | None = Field(
+        None, description="how long force/torque is held (s), > 0, <= 1e6")
 
     @model_validator(mode="after")
-    def _check_not_empty(self):
-        if not self.set.given():
+    def _check_kind(self):
+        push = self.force is not None or self.torque is not None
+        if self.set is not None and (push or self.duration is not None):
+            key = "duration" if not push else ("force" if self.force is not None else "torque")
+            _fail([((key,), "a disturbance either sets states (set) or pushes (force/torque "
+                            "with duration): write two entries")])
+        if self.set is None and not push:
+            _fail([((), "give set (state values), or force and/or torque with duration")])
+        if self.set is not None and not self.set.given():
             _fail([(("set",), "must give at least one state component")])
+        if push and self.duration is None:
+            _fail([(("duration",), "required with force or torque: how long it is held (s)")])
+        if self.torque is not None and self.torque.theta1 is None and self.torque.theta2 is None:
+            _fail([(("torque",), "must give theta1 and/or theta2 (N m)")])
         return self
+
+
+class Setpoint(_Model):
+    """From ``time`` on, the cart setpoint is ``cart`` (until the next entry)."""
+
+    time: NonNegativeReal = Field(description="when (s), 0 <= time <= simulation.duration")
+    cart: Position = Field(description="cart setpoint (m), within ±1000")
 
 
 class Simulation(_Model):
@@ -932,7 +1015,11 @@ class Simulation(_Model):
         "±1000 (SI), and a link rate times the RK4 step at most 0.5 rad"
     )
     disturbances: tuple[Disturbance, ...] = Field(
-        (), description="state resets during the run (values as for initial_state)")
+        (), description="state resets ({time, set}, values as for initial_state) and pushes "
+        "({time, force and/or torque, duration})")
+    setpoints: tuple[Setpoint, ...] = Field(
+        (), description="cart setpoint schedule: from each entry's time on, the cart is "
+        "driven to its position; 0 m before the first entry")
 
     @field_validator("disturbances")
     @classmethod
@@ -948,6 +1035,106 @@ class Simulation(_Model):
         if problems:
             _fail(problems)
         return value
+
+    @field_validator("setpoints")
+    @classmethod
+    def _check_setpoints(cls, value, info: ValidationInfo):
+        duration = info.data.get("duration")
+        problems = [((i, "time"), f"must be > the previous entry's time ({value[i - 1].time:g} "
+                     f"s), got {sp.time:g}")
+                    for i, sp in enumerate(value) if i and not sp.time > value[i - 1].time]
+        if duration is not None:
+            problems += [((i, "time"), f"must be <= simulation.duration ({duration:g} s), got "
+                          f"{sp.time:g}") for i, sp in enumerate(value) if sp.time > duration]
+        if problems:
+            _fail(problems)
+        return value
+
+
+StateName = Literal["cart", "theta1", "theta2", "cart_velocity", "theta1_rate", "theta2_rate"]
+#: Seeds of the noise: numpy's generators take any non-negative integer; 2^63 keeps it an int64.
+Seed = _between(0, 2**63 - 1, kind=int)
+
+
+class Measurement(_Model):
+    """What the controllers see: measured states, their noise and the estimator.
+
+    The default (every state measured, no noise, ``true_state``) is full-state feedback on the
+    true state, as without this section.
+    """
+
+    states: tuple[StateName, ...] = Field(
+        STATE_NAMES, min_length=1, description="measured state components, unique (default all)")
+    noise: NoiseValues = Field(
+        NoiseValues(), description="standard deviation of the Gaussian noise on each measured "
+        "component (m, rad, m/s, rad/s, or deg with _deg keys), >= 0; not given: 0")
+    seed: Seed = Field(0, description="seed of the noise (the same draws for every controller)")
+    estimator: Literal["true_state", "kalman"] = Field(
+        "true_state", description="true_state: the controllers get the true state (the "
+        "measurements are not used); kalman: a steady-state Kalman filter on the design model")
+    process_noise: _between(0.0, 1e6, open_low=True) = Field(
+        1.0, description="Kalman design: standard deviation (N) of a force noise on the cart, "
+        "per sample, that stands for everything the model misses; > 0, <= 1e6")
+
+    @field_validator("states")
+    @classmethod
+    def _check_unique_states(cls, value):
+        problems = [((i,), f"duplicate state {name!r}")
+                    for i, name in enumerate(value) if name in value[:i]]
+        if problems:
+            _fail(problems)
+        return value
+
+    @model_validator(mode="after")
+    def _check_noise(self):
+        problems = []
+        std = self.noise.si()
+        for key in self.noise.given():
+            name = DEGREE_KEYS.get(key, key)
+            if name not in self.states:
+                problems.append((("noise", key), f"{name} is not measured (measurement.states)"))
+        if self.estimator == "kalman":
+            for i, name in enumerate(self.states):
+                if not std.get(_STATE_INDEX[name], 0.0) > 0:
+                    problems.append((("states", i), f"the Kalman filter needs a noise > 0 on "
+                                     f"each measured state (its covariance); give noise.{name}"))
+        if problems:
+            _fail(problems)
+        return self
+
+    def measured_indices(self) -> tuple[int, ...]:
+        """Indices of the measured components in the state, in the order of ``states``."""
+        return tuple(_STATE_INDEX[name] for name in self.states)
+
+    def noise_std(self) -> np.ndarray:
+        """Standard deviations of the measured components, SI/radians, shape (m,)."""
+        std = self.noise.si()
+        return np.array([std.get(i, 0.0) for i in self.measured_indices()])
+
+
+class TruePlant(_Model):
+    """The simulated plant where it differs from ``plant`` (the controllers' design model).
+
+    Each field not given is the ``plant`` value.
+    """
+
+    cart_mass: Mass | None = Field(None, description="cart mass m (kg), 0.001..1000")
+    link1_mass: Mass | None = Field(None, description="lower link mass m1 (kg), 0.001..1000")
+    link2_mass: Mass | None = Field(None, description="upper link mass m2 (kg), 0.001..1000")
+    link1_length: Length | None = Field(None, description="lower link length L1 (m), 0.01..100")
+    link2_length: Length | None = Field(None, description="upper link length L2 (m), 0.01..100")
+    cart_friction: Damping | None = Field(None, description="cart friction v1 (N s/m), 0..1000")
+    link1_damping: Damping | None = Field(
+        None, description="damping at the cart pivot v2 (N m s/rad), 0..1000")
+    link2_damping: Damping | None = Field(
+        None, description="damping at the joint between the links v3 (N m s/rad), 0..1000")
+    gravity: Gravity | None = Field(None, description="g (m/s^2), 0.01..100")
+    damping: Literal["absolute", "relative"] | None = Field(
+        None, description="absolute or relative link damping")
+
+    def given(self) -> dict:
+        """The fields given, by name."""
+        return {k: v for k in type(self).model_fields if (v := getattr(self, k)) is not None}
 
 
 ControllerName = Literal["lqr", "mpc", "empc"]
@@ -973,6 +1160,12 @@ class Scenario(_Model):
     mpc: MPC = Field(MPC(), description="MPC formulation")
     regions: Regions = Field(Regions(), description="explicit partition")
     simulation: Simulation = Field(Simulation(), description="closed-loop simulation")
+    true_plant: TruePlant | None = Field(
+        None, description="the simulated plant where it differs from plant (model mismatch); "
+        "the controllers are designed on plant")
+    measurement: Measurement = Field(
+        Measurement(), description="measured states, noise and estimator (default: the true "
+        "state)")
     controllers: tuple[ControllerName, ...] = Field(
         ("lqr", "mpc", "empc"), min_length=1, description="controllers to run, unique"
     )
@@ -1047,10 +1240,12 @@ class Scenario(_Model):
             problems.append((where, f"the condensed QP would have {rows} constraint rows (2 per "
                              f"bounded input or cart step); at most {MAX_ROWS}: bound fewer "
                              "steps (cart_bound_steps) or shorten the horizon"))
-        elif rows * (nz + 6) > MAX_QP_SIZE:
-            problems.append((where, f"the condensed QP would be {rows} rows x {nz} moves (+ 6 "
-                             f"states) = {rows * (nz + 6)} numbers; at most {MAX_QP_SIZE}: "
-                             "fewer bounded steps or fewer free moves (control_horizon)"))
+        elif rows * (nz + self.parameter_count()) > MAX_QP_SIZE:
+            n_theta = self.parameter_count()
+            problems.append((where, f"the condensed QP would be {rows} rows x {nz} moves (+ "
+                             f"{n_theta} parameters) = {rows * (nz + n_theta)} numbers; at most "
+                             f"{MAX_QP_SIZE}: fewer bounded steps or fewer free moves "
+                             "(control_horizon)"))
         lam = self.unstable_eigenvalue()
         if lam * Ts > MAX_LAMBDA_TS:
             problems.append((("sample_time",),
@@ -1070,6 +1265,29 @@ class Scenario(_Model):
             _fail(problems)
         return self
 
+    @model_validator(mode="after")
+    def _check_estimator(self):
+        # The Kalman filter's Riccati equation has a stabilising solution only if every mode of
+        # the design model that does not decay (|z| >= 1) shows in the measured states (PBH).
+        meas = self.measurement
+        if meas.estimator != "kalman" or not self.unstable_eigenvalue() * self.sample_time \
+                <= MAX_LAMBDA_TS:
+            return self
+        from dipctl.plant import discretize, linearize
+
+        A, _ = discretize(*linearize(self.plant_parameters()), self.sample_time)
+        C = np.eye(len(STATE_NAMES))[list(meas.measured_indices())]
+        for z in np.linalg.eigvals(A):
+            if abs(z) >= 1.0 - 1e-9:
+                pbh = np.vstack([z * np.eye(len(A)) - A, C])
+                sv = np.linalg.svd(pbh, compute_uv=False)
+                if sv[-1] <= 1e-9 * sv[0]:
+                    _fail([(("measurement", "states"),
+                            f"the design model's mode z = {z:.6g} does not show in the measured "
+                            f"states {list(meas.states)}: no Kalman filter can estimate it; "
+                            "measure more states (e.g. cart, theta1, theta2)")])
+        return self
+
     def _integration_problems(self) -> list:
         """States and inputs the RK4 step (Ts / substeps) cannot follow without diverging."""
         from dipctl.plant import linearize
@@ -1079,7 +1297,7 @@ class Scenario(_Model):
         problems = []
         sets = [(("simulation", "initial_state"), sim.initial_state)]
         sets += [(("simulation", "disturbances", i, "set"), d.set)
-                 for i, d in enumerate(sim.disturbances)]
+                 for i, d in enumerate(sim.disturbances) if d.set is not None]
         for where, values in sets:
             for key, value in values.given().items():
                 si = math.radians(value) if key in DEGREE_KEYS else value
@@ -1088,16 +1306,38 @@ class Scenario(_Model):
                                      f"{value:g} turns the link by {abs(si) * h:.3g} rad in one "
                                      f"RK4 step of {h:g} s (at most {MAX_TURN_PER_STEP:g}): "
                                      "raise simulation.substeps or give a smaller rate"))
-        with np.errstate(all="ignore"):
-            _, Bc = linearize(self.plant_parameters())
+        from dipctl.plant import mass_matrix
+
         u_max = max(abs(v) for v in self.mpc.input_bounds)
-        kick = float(np.abs(Bc[4:6]).max()) * u_max * h * h
-        if not kick <= MAX_KICK_PER_STEP:
-            problems.append((("mpc", "input_bounds"),
-                             f"the full input ({u_max:g} N) turns a link by {kick:.3g} rad in one "
-                             f"RK4 step of {h:g} s (at most {MAX_KICK_PER_STEP:g}): the "
-                             "simulation would diverge; narrow the bounds or raise "
-                             "simulation.substeps"))
+        # The largest disturbance force and couples that can act at once (they add).
+        pushes = [d for d in sim.disturbances if d.set is None]
+        push_force = sum(abs(d.force or 0.0) for d in pushes)
+        push_torque = [sum(abs(getattr(d.torque, j) or 0.0) for d in pushes if d.torque)
+                       for j in ("theta1", "theta2")]
+        plants = [((), self.plant_parameters())]
+        if self.true_plant is not None:
+            plants.append((("true_plant",), self.true_plant_parameters()))
+        for where, params in plants:
+            with np.errstate(all="ignore"):
+                _, Bc = linearize(params)
+                d1_inv = np.linalg.inv(mass_matrix(np.zeros(3), params))
+            what = "" if not where else " of the true plant"
+            kick = float(np.abs(Bc[4:6]).max()) * u_max * h * h
+            if not kick <= MAX_KICK_PER_STEP:
+                problems.append((where or ("mpc", "input_bounds"),
+                                 f"the full input ({u_max:g} N) turns a link{what} by {kick:.3g} "
+                                 f"rad in one RK4 step of {h:g} s (at most "
+                                 f"{MAX_KICK_PER_STEP:g}): the simulation would diverge; narrow "
+                                 "the bounds or raise simulation.substeps"))
+            # The input and the pushes together: the angle one RK4 step adds to a link.
+            gen = np.array([u_max + push_force, *push_torque])
+            push_kick = float((np.abs(d1_inv[1:]) @ gen).max()) * h * h if pushes else 0.0
+            if kick <= MAX_KICK_PER_STEP and not push_kick <= MAX_KICK_PER_STEP:
+                problems.append((("simulation", "disturbances"),
+                                 f"the input and the pushes together turn a link{what} by "
+                                 f"{push_kick:.3g} rad in one RK4 step of {h:g} s (at most "
+                                 f"{MAX_KICK_PER_STEP:g}): the simulation would diverge; give "
+                                 "smaller forces or couples, or raise simulation.substeps"))
         return problems
 
     def constraint_rows(self) -> int:
@@ -1110,6 +1350,8 @@ class Scenario(_Model):
         if mpc.cart_bounds is not None:
             rows += 2 * (mpc.cart_bound_steps or mpc.horizon)
             rows += mpc.cart_constraint == "soft"
+        if mpc.input_rate_bound is not None:
+            rows += 2 * mpc.control_horizon
         return rows
 
     def unstable_eigenvalue(self) -> float:
@@ -1138,8 +1380,42 @@ class Scenario(_Model):
         return [check_expectation(text, self.controllers) for text in self.expectations]
 
     def plant_parameters(self) -> PlantParameters:
-        """The plant parameters as the dataclass the dynamics use."""
+        """The plant parameters as the dataclass the dynamics use (the design model)."""
         return PlantParameters(**self.plant.model_dump())
+
+    def true_plant_parameters(self) -> PlantParameters:
+        """The simulated plant: ``plant`` with the fields ``true_plant`` gives replaced."""
+        if self.true_plant is None:
+            return self.plant_parameters()
+        return PlantParameters(**{**self.plant.model_dump(), **self.true_plant.given()})
+
+    def disturbance_loads(self) -> tuple:
+        """The force and torque disturbances as :class:`dipctl.plant.ExternalLoad`, by start.
+
+        Returns
+        -------
+        tuple of ExternalLoad
+            ``start = time``, ``end = time + duration`` (s), force (N), couples (N m).
+        """
+        from dipctl.plant import ExternalLoad
+
+        loads = []
+        for d in self.simulation.disturbances:
+            if d.set is not None:
+                continue
+            torque = d.torque or LinkTorques()
+            loads.append(ExternalLoad(start=float(d.time), end=float(d.time + d.duration),
+                                      force=float(d.force or 0.0),
+                                      torque1=float(torque.theta1 or 0.0),
+                                      torque2=float(torque.theta2 or 0.0)))
+        return tuple(sorted(loads, key=lambda load: load.start))
+
+    def last_disturbance_time(self) -> float:
+        """When the last disturbance (a reset, or the start of a push) happens, s; 0 if none.
+
+        The metrics' peaks and settling times are taken from then on.
+        """
+        return max((float(d.time) for d in self.simulation.disturbances), default=0.0)
 
     def weight_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Stage weights.
@@ -1159,16 +1435,47 @@ class Scenario(_Model):
         return x0
 
     def disturbance_events(self) -> list[tuple[float, dict[int, float]]]:
-        """The disturbances as ``(time, {state index: value})``, sorted by time (stable).
-
-        Values are SI/radians.
+        """The state resets (``{time, set}`` disturbances) as ``(time, {state index: value})``,
+        sorted by time (stable). Values are SI/radians. The pushes: :meth:`disturbance_loads`.
         """
-        events = [(float(d.time), d.set.si()) for d in self.simulation.disturbances]
+        events = [(float(d.time), d.set.si()) for d in self.simulation.disturbances
+                  if d.set is not None]
         return sorted(events, key=lambda event: event[0])
 
     def box_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper corners of the partition's state box, SI/radians, shape (6,) each."""
         return self.regions.box.bounds()
+
+    def setpoint_schedule(self, t) -> np.ndarray:
+        """The cart setpoint (m) at times ``t`` (s), shape of ``t``: the last entry of
+        ``simulation.setpoints`` due by then (1e-9 s early counts, as for disturbances), 0
+        before the first."""
+        t = np.asarray(t, float)
+        out = np.zeros(t.shape)
+        for sp in self.simulation.setpoints:
+            out[t >= sp.time - 1e-9] = sp.cart
+        return out
+
+    def tracks_setpoints(self) -> bool:
+        """Whether the scenario has a setpoint schedule (a nonzero setpoint at some time)."""
+        return any(sp.cart != 0 for sp in self.simulation.setpoints)
+
+    def parameter_count(self) -> int:
+        """Dimension of the QP's parameter: the 6 states, + 1 for the setpoint (setpoints and a
+        cart bound), + 1 for the previous input (a rate limit); see
+        :meth:`dipctl.design.MPCProblem.parameter`."""
+        return (6 + (self.tracks_setpoints() and self.mpc.cart_bounds is not None)
+                + (self.mpc.input_rate_bound is not None))
+
+    def setpoint_range(self) -> tuple[float, float]:
+        """``regions.box.setpoint``, default the cart bound range (m)."""
+        box = self.regions.box.setpoint or self.mpc.cart_bounds
+        return float(box[0]), float(box[1])
+
+    def previous_input_range(self) -> tuple[float, float]:
+        """``regions.box.previous_input``, default the input bounds (N)."""
+        box = self.regions.box.previous_input or self.mpc.input_bounds
+        return float(box[0]), float(box[1])
 
     def input_bounds(self) -> tuple[float, float]:
         """``(lower, upper)`` input bounds in N."""

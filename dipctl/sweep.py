@@ -7,9 +7,12 @@ the nonlinear plant), but all trajectories advance together: :func:`dipctl.plant
 explicit MPC through :class:`~dipctl.fastlaw.FastLaw` (with the scenario's fallback where a state
 is outside the partition), the online MPC (``mpc``, on request) one QP per trajectory and step.
 
-Plant variations (``param_spread``) scale the masses and lengths of the simulated plant (not the
-controller's model, which stays nominal): ``param_sets`` random draws, uniform within ±spread %,
-plus the nominal plant; every initial state runs with every set.
+Plant variations (``param_spread``) scale the masses and lengths of the simulated plant (the
+scenario's ``true_plant``, else its ``plant``; not the controller's model, which stays ``plant``):
+``param_sets`` random draws, uniform within ±spread %, plus the simulated plant itself; every
+initial state runs with every set. The scenario's pushes (force and torque disturbances) act as
+in :func:`dipctl.closed_loop.run`. The controllers act on the true state: the ``measurement``
+section (noise, Kalman estimate) is not simulated by a sweep.
 
 The result holds, per controller, the per-trajectory metrics (the same definitions as
 :func:`dipctl.metrics.compute_metrics`: ``stabilized``, peaks, ``cart_limit_held``), the share
@@ -89,7 +92,8 @@ class SweepResult:
     initial_states : ndarray, shape (n, 6)
         SI units / radians.
     param_sets : list of dict
-        Plant parameters of each set (set 0 is the scenario's own plant).
+        Plant parameters of each set (set 0 is the scenario's simulated plant: ``true_plant``,
+        else ``plant``).
     metrics : dict
         ``metrics[controller][key]`` is an ndarray of shape (n_sets, n) for every key of
         ``SWEEP_METRICS`` (peaks in m, deg, N over the window after the last disturbance, as in
@@ -229,8 +233,9 @@ class _BatchLQR:
         self.KT = np.asarray(K, float).reshape(1, -1).T  # (6, 1)
         self.outside = 0
 
-    def __call__(self, X):
-        return -(X @ self.KT)[:, 0]
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        # u = -K (x - r e_cart): the LQR tracks the cart setpoint by shifting its state
+        return -((X - np.asarray(reference)[..., None] * np.eye(X.shape[1])[0]) @ self.KT)[:, 0]
 
 
 class _BatchEMPC:
@@ -252,13 +257,14 @@ class _BatchEMPC:
     def reset(self, n):
         self.outside = np.zeros(n, dtype=np.int64)
 
-    def __call__(self, X):
-        u = self.law.u0_batch(X)
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        X = self.ctrl.law.problem.parameter(X, reference, u_prev)  # (the law's theta)
+        u = self.law.u0_batch(np.ascontiguousarray(X))
         bad = np.isnan(u)
         if bad.any():
             self.outside += bad
             if self.ctrl.fallback == "lqr":
-                u[bad] = -(X[bad] @ self.KT)[:, 0]
+                u[bad] = -(X[bad, :6] @ self.KT)[:, 0]
             else:  # soft / nearest / mpc: the controller's own fallback, one state at a time
                 for i in np.flatnonzero(bad):
                     u[i] = float(np.asarray(self.ctrl._fallback(X[i])).reshape(-1)[0])
@@ -271,8 +277,8 @@ class _BatchMPC:
 
         self.ctrl = online_mpc(scenario)
 
-    def __call__(self, X):
-        return self.ctrl.evaluate(X)[:, 0]
+    def __call__(self, X, reference=0.0, u_prev=0.0):
+        return self.ctrl.evaluate(X, reference, u_prev)[:, 0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,9 +294,12 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
     substeps = scenario.simulation.substeps
     u_lo, u_hi = scenario.input_bounds()
     events = scenario.disturbance_events()
-    window_start = events[-1][0] if events else 0.0
+    loads = scenario.disturbance_loads()
+    window_start = scenario.last_disturbance_time()
     lo, hi = scenario.mpc.cart_bounds or (-0.5, 0.5)
     t = np.arange(n_steps + 1) * Ts
+    setpoint = scenario.setpoint_schedule(t)
+    u_prev = np.zeros(n)
     x = np.array(X0, float)
     peaks = {k: np.zeros(n) for k in ("cart", "th1", "th2", "u")}
     fallen = np.zeros(n, dtype=bool)
@@ -316,12 +325,13 @@ def _run_batch(ctrl, X0, params, scenario, n_steps, keep, progress, tick):
             held &= (x[:, 0] >= lo) & (x[:, 0] <= hi)
             if k == n_steps:
                 break
-            u = np.clip(ctrl(x), u_lo, u_hi)
+            u = np.clip(ctrl(x, setpoint[k], u_prev), u_lo, u_hi)
+            u_prev = u
             if keep:
                 us[k] = u
             if in_window:
                 np.maximum(peaks["u"], np.abs(u), out=peaks["u"])
-            x = plant.rk4_step(x, u, Ts, params, substeps)
+            x = plant.integrate_sample(x, u, t[k], Ts, params, substeps, loads)
             if progress is not None and k % 50 == 0:
                 tick(50 * n)
     finite_end = np.isfinite(x).all(axis=1)
@@ -550,7 +560,7 @@ def sweep(scenario, controllers=("lqr", "empc"), *, grid=None, samples=None, see
         for name in map_axes:
             _component(name)
         X0, spec = _sample_states(int(samples), ranges, seed, base, map_axes, bins)
-    psets = _param_sets(scenario.plant_parameters(), param_spread, int(param_sets), seed)
+    psets = _param_sets(scenario.true_plant_parameters(), param_spread, int(param_sets), seed)
     Ts = float(scenario.sample_time)
     dur = float(duration if duration is not None else scenario.simulation.duration)
     n_steps = int(round(dur / Ts))
