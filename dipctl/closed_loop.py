@@ -62,6 +62,27 @@ class SimulationResult:
         return self.x[:-1] if self.x_est is None else self.x_est
 
 
+def _evaluator(ctrl, scenario):
+    """``f(x, reference, u_prev) -> u`` calling ``ctrl.evaluate`` with the context it takes.
+
+    A controller written against the older ``evaluate(x)`` still runs a regulation scenario;
+    one that needs the setpoint or the previous input and cannot take them is refused.
+    """
+    import inspect
+
+    try:
+        params = inspect.signature(ctrl.evaluate).parameters.values()
+    except (TypeError, ValueError):  # (a builtin: assume the full form)
+        params = ()
+    takes = any(p.kind is p.VAR_KEYWORD or p.name in ("reference", "u_prev") for p in params)
+    if takes or not params:
+        return lambda x, r, up: ctrl.evaluate(x, reference=r, u_prev=up)
+    if scenario.simulation.setpoints or scenario.mpc.input_rate_bound is not None:
+        raise TypeError(f"{type(ctrl).__name__}.evaluate takes no reference/u_prev keywords: "
+                        "it cannot follow this scenario's setpoints or rate limit")
+    return lambda x, r, up: ctrl.evaluate(x)
+
+
 def run(scenario, ctrl) -> SimulationResult:
     """Run the scenario's closed loop on the nonlinear plant with a controller object.
 
@@ -80,7 +101,9 @@ def run(scenario, ctrl) -> SimulationResult:
     ctrl : object with ``evaluate(x, reference=r, u_prev=u) -> (1,)`` (and optionally
         ``reset()``, ``name`` and the counters ``unsolved``, ``outside_partition_steps``,
         ``infeasible_steps``); ``reference`` is the cart setpoint due at the sample (m),
-        ``u_prev`` the input applied over the previous sample (N; 0 at the first)
+        ``u_prev`` the input applied over the previous sample (N; 0 at the first). A
+        controller whose ``evaluate`` takes the state alone runs scenarios without setpoints
+        and rate limits (where those two are 0 and unused).
     """
     # (imported here: the estimator's design pulls in python-control, which a loop on the true
     # state does not need)
@@ -88,6 +111,7 @@ def run(scenario, ctrl) -> SimulationResult:
 
     if hasattr(ctrl, "reset"):
         ctrl.reset()
+    evaluate = _evaluator(ctrl, scenario)
     name = getattr(ctrl, "name", type(ctrl).__name__)
 
     params = scenario.true_plant_parameters()
@@ -135,7 +159,7 @@ def run(scenario, ctrl) -> SimulationResult:
             x_est[k] = x_seen = kalman.correct(prior, x[k, measured] + noise[k])
         before = counters()
         start = time.perf_counter()
-        uk = ctrl.evaluate(x_seen, reference=setpoint[k], u_prev=u[k - 1] if k else 0.0)
+        uk = evaluate(x_seen, setpoint[k], u[k - 1] if k else 0.0)
         step_times[k] = time.perf_counter() - start
         after = counters()
         fallback[k], infeasible[k] = after[0] > before[0], after[1] > before[1]

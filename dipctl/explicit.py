@@ -182,7 +182,7 @@ class BuildResult:
 
 def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=None,
                     on_wait=None, max_regions=None, time_limit=None,
-                    cover_closed_loop: bool = True) -> BuildResult:
+                    cover_closed_loop: bool = True, executor=None) -> BuildResult:
     """Build the scenario's partition, or load it from the cache when it is there.
 
     Parameters
@@ -203,6 +203,8 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
         Keep a region for every state of the scenario's own closed loop (under the online MPC)
         that lies in the box, however thin (:func:`closed_loop_cover`); the cache key then
         includes what defines that loop (:func:`closed_loop_definition`).
+    executor : optional
+        Where the build's rounds run (:func:`dipctl.mpqp.solve_mpqp`); the same partition.
 
     A cached file is used only after :func:`dipctl.cache_check.check_entry` (structure, the
     scenario's problem, the law at sampled regions); a cache folder that cannot be written
@@ -235,7 +237,7 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
                               problem.lower, problem.upper, problem.c, tol=tol,
                               max_regions=max_regions or reg.max_regions,
                               time_limit=limit - spent, progress=progress, cover=cover,
-                              coverage=reg.coverage)
+                              coverage=reg.coverage, executor=executor)
         except BuildLimitError as exc:
             if not spent or "time limit" not in str(exc):
                 raise

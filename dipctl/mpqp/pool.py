@@ -1,6 +1,10 @@
-"""The worker processes of the walk (forked, so that they inherit the task's problem)."""
+"""The worker processes of the walk: forked (so that they inherit the task's problem), or the
+workers of a Dask cluster (:mod:`dipctl.executor`), which get the problem scattered once."""
 
 from __future__ import annotations
+
+import math
+import threading
 
 
 def _apply(job):
@@ -12,18 +16,33 @@ def _apply(job):
 class _Pool:
     """Worker processes for the walk, started on first use (small problems never pay for
     them) by fork, so that they inherit ``_TASK``; ``workers`` 1 runs everything in-process.
+
+    With a Dask ``executor`` the large rounds go to its workers instead (``workers`` is then
+    not used): on first use the problem (``_TASK``) is scattered to every worker once, and each
+    task, a chunk of a round's items, installs it in its worker's ``_TASK`` if that worker does
+    not hold it yet (:func:`_dask_chunk`). Results come back in order, so the walk, and the
+    partition, are the same as with the forked pool.
     """
 
     #: Rounds with fewer candidates than this run in-process.
     MIN_BATCH = 256
+    #: Items per Dask task at most (a task costs a few ms on the scheduler and the network:
+    #: about a hundred candidates' work; fewer, larger tasks balance worse at a round's end).
+    DASK_CHUNK = 512
 
-    def __init__(self, workers):
+    def __init__(self, workers, executor=None):
+        from dipctl.executor import is_local
+
         self.workers = max(1, int(workers))
         self.pool = None
+        self.executor = None if is_local(executor) else executor
+        self.dask = None  # (ExitStack, session, scattered task, token) once started
 
     @property
     def used(self):
-        """Processes the walk ran in: 1 until the workers were started."""
+        """Processes the walk ran in: 1 until the workers were started (Dask: its threads)."""
+        if self.dask is not None:
+            return self.dask[1].threads
         return 1 if self.pool is None else self.workers
 
     def __enter__(self):
@@ -33,6 +52,9 @@ class _Pool:
         if self.pool is not None:
             self.pool.terminate()
             self.pool.join()
+        if self.dask is not None:
+            stack, self.dask = self.dask[0], None
+            stack.close()  # closes a cluster that was started for this build
 
     #: While waiting for a worker's result, ``on_wait`` is called this often (s).
     WAIT_TICK = 0.2
@@ -44,6 +66,10 @@ class _Pool:
         chunk of large tasks can take seconds, and the caller's time limit (which raises out of
         ``on_wait``, and the pool is then terminated) must not wait for it.
         """
+        if self.executor is not None:
+            if len(items) < self.MIN_BATCH:
+                return map(fn, items)
+            return self._dask_map(fn, items, on_wait)
         if self.workers == 1 or len(items) < self.MIN_BATCH:
             return map(fn, items)
         import multiprocessing
@@ -68,3 +94,61 @@ class _Pool:
                 yield from done
 
         return ordered()
+
+    def _dask_map(self, fn, items, on_wait=None):
+        if self.dask is None:
+            import contextlib
+            import uuid
+
+            from dipctl.executor import dask_session
+            from dipctl.mpqp.walk import _TASK
+
+            stack = contextlib.ExitStack()
+            try:
+                session = stack.enter_context(dask_session(self.executor))
+                token = uuid.uuid4().hex
+                self.dask = (stack, session, session.scatter(dict(_TASK)), token)
+            except BaseException:
+                stack.close()
+                raise
+        _, session, task, token = self.dask
+        size = max(1, min(self.DASK_CHUNK, math.ceil(len(items) / (4 * session.threads))))
+        bounds = [(lo, min(len(items), lo + size)) for lo in range(0, len(items), size)]
+        args = [(task, token, fn, items[lo:hi]) for lo, hi in bounds]
+
+        def describe(i):
+            lo, hi = bounds[i]
+            name = getattr(fn, "__name__", None) or getattr(fn, "func", fn).__name__
+            return (f"region build: {name} on items {lo}..{hi - 1} of a round of "
+                    f"{len(items)}")
+
+        for chunk in session.imap(_dask_chunk, args, describe, on_wait=on_wait,
+                                   tick=self.WAIT_TICK):
+            yield from chunk
+
+
+#: On a Dask worker: the token of the problem installed in ``_TASK``; the lock keeps a worker
+#: with several threads from installing one problem while another thread runs on the last.
+_INSTALLED = [None]
+_LOCK = threading.Lock()
+_BLAS = []
+
+
+def _dask_chunk(task, token, fn, items):
+    """A Dask task: ``[fn(item) for item in items]`` with ``task`` installed as ``_TASK``.
+
+    ``task`` is the scattered problem (the worker holds it: it is not sent with each task).
+    BLAS is held to one thread, as in the build's own process (small matrices).
+    """
+    from threadpoolctl import ThreadpoolController
+
+    from dipctl.mpqp.walk import _TASK
+
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    with _LOCK, _BLAS[0].limit(limits=1):
+        if _INSTALLED[0] != token or not _TASK:
+            _TASK.clear()
+            _TASK.update(task)
+            _INSTALLED[0] = token
+        return [fn(item) for item in items]

@@ -44,6 +44,7 @@ def solve_mpqp(
     cover=None,
     check_samples=1000,
     coverage=None,
+    executor=None,
 ):
     r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
 
@@ -97,6 +98,9 @@ def solve_mpqp(
         ``stats["coverage_estimate_samples"]`` feasible parameters, each measured before any
         region was seeded from it), ``stats["coverage_met"]`` whether it meets the target,
         ``stats["refine_added"]`` the regions added (see :mod:`dipctl.mpqp.refine`).
+    executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
+        Where the exploration's large rounds run (:mod:`dipctl.executor`): the forked pool of
+        ``workers`` (default), or Dask workers (``workers`` unused). The same partition.
 
     Returns
     -------
@@ -130,6 +134,7 @@ def solve_mpqp(
             cover,
             check_samples,
             coverage,
+            executor,
         )
 
 
@@ -221,7 +226,7 @@ def _check(H, F, G, W, S, lower, upper, c):
 
 def _solve(
     H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
-    workers, cover=None, check_samples=1000, coverage=None,
+    workers, cover=None, check_samples=1000, coverage=None, executor=None,
 ):
     t0 = time.perf_counter()
     H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
@@ -266,7 +271,7 @@ def _solve(
                                            np.hstack([S, W[:, None]])),
                      rays=np.random.default_rng(12345).standard_normal((_RAYS_PER_DIM * n, n)))
         try:
-            with _Pool(workers) as pool:
+            with _Pool(workers, executor) as pool:
                 _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
                 _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
                 if cover is not None and len(cover):
