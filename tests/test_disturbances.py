@@ -52,7 +52,9 @@ def test_torque_is_the_generalised_force_on_its_own_link():
     x = rng.uniform(-1, 1, (20, 6)) * [1, np.pi, np.pi, 2, 8, 8]
     tau = (0.7, -0.3)
     diff = dynamics(x, 1.5, FREE, tau) - dynamics(x, 1.5, FREE)
-    expected = np.linalg.solve(mass_matrix(x[:, :3], FREE), np.array([0.0, *tau]))
+    # (b as a stack of column vectors: numpy < 2 reads a 1-D b against a stack as a matrix)
+    b = np.broadcast_to(np.array([0.0, *tau])[:, None], (len(x), 3, 1))
+    expected = np.linalg.solve(mass_matrix(x[:, :3], FREE), b)[..., 0]
     np.testing.assert_allclose(diff[:, :3], 0.0, atol=0)
     np.testing.assert_allclose(diff[:, 3:], expected, rtol=1e-10, atol=1e-12)
     # One state and a batch of states take the same path.
