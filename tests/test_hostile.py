@@ -163,6 +163,14 @@ def _leaves(data, path=()):
 
 
 BASE = scenario_data("cart-push")
+# ... with every section #16 added, so that the mutations reach their fields too.
+BASE["mpc"]["input_rate_bound"] = 2.0
+BASE["simulation"]["setpoints"] = [{"time": 0.1, "cart": 0.1}]
+BASE["simulation"]["disturbances"] = [*BASE["simulation"].get("disturbances", []),
+                                      {"time": 0.05, "force": 5.0, "duration": 0.02},
+                                      {"time": 0.1, "torque": {"theta1": 0.1}, "duration": 0.01}]
+BASE["measurement"] = scenario_data("robust-push")["measurement"]
+BASE["true_plant"] = {"link2_mass": 0.25}
 LEAVES = list(_leaves(BASE))
 SCALARS = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
@@ -173,6 +181,15 @@ SCALARS = st.one_of(
 VALUES = st.one_of(SCALARS, st.lists(SCALARS, max_size=7),
                    st.dictionaries(st.sampled_from(["cart", "theta1_deg", "x"]), SCALARS,
                                    max_size=3))
+
+
+def test_the_mutations_start_from_a_valid_scenario_with_every_new_section():
+    """(Else every mutation would be refused, and the property tests below could not fail.)"""
+    sc = parse_scenario(yaml.safe_dump(BASE, sort_keys=False), "base.yaml")
+    assert sc.mpc.input_rate_bound == 2.0 and sc.simulation.setpoints
+    assert sc.measurement.estimator == "kalman" and len(sc.disturbance_loads()) == 2
+    assert sc.true_plant_parameters() != sc.plant_parameters()
+    assert any(path[0] in ("measurement", "true_plant") for path in LEAVES)
 
 
 def _set(data, path, value):
@@ -204,7 +221,7 @@ def test_random_scenario_mutations_are_valid_and_computable_or_refused_by_field(
             return
         # Accepted: then the work it asks for is computable (the cheap part of it here).
         problem = mpc_problem(sc)
-        sol = qp_solver(problem).solve(sc.initial_state())
+        sol = qp_solver(problem).solve(problem.parameter(sc.initial_state()))
     assert sol.status in ("solved", "infeasible")
 
 
