@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import json
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +19,7 @@ from dipctl import cache
 from dipctl.design import MPCProblem, mpc_problem, soft_problem, soft_scenario
 from dipctl.fastlaw import FastLaw
 from dipctl.mpqp import BuildLimitError, Partition, solve_mpqp
+from dipctl.mpqp.partition import _time_check
 
 
 def problem_arrays(problem: MPCProblem) -> dict:
@@ -224,25 +224,19 @@ def build_partition(scenario, cache_dir=None, *, force: bool = False, progress=N
         # The time limit holds for the whole build: the closed-loop run for the cover included.
         limit = float(time_limit or reg.time_limit)
         start = time.perf_counter()
-
-        def check():
-            if time.perf_counter() - start > limit:
-                raise BuildLimitError(f"mpQP build stopped at the time limit of {limit:g} s "
-                                      "in the closed-loop run for the cover (no region yet)")
-
+        check = _time_check(start, limit, "in the closed-loop run for the cover (no region yet)")
         cover = closed_loop_cover(scenario, check) if cover_closed_loop else None
         spent = time.perf_counter() - start
         try:
             part = solve_mpqp(problem.H, problem.F, problem.G, problem.W, problem.S,
                               problem.lower, problem.upper, problem.c, tol=tol,
                               max_regions=max_regions or reg.max_regions,
-                              time_limit=limit - spent, progress=progress, cover=cover,
+                              time_limit=limit, started=start, progress=progress, cover=cover,
                               coverage=reg.coverage, executor=executor)
         except BuildLimitError as exc:
             if not spent or "time limit" not in str(exc):
                 raise
-            said = re.sub(r"time limit of \S+ s", f"time limit of {limit:g} s", str(exc), count=1)
-            raise BuildLimitError(f"{said} (the closed-loop run for the cover took "
+            raise BuildLimitError(f"{exc} (the closed-loop run for the cover took "
                                   f"{spent:.1f} s of it)") from None
         stats = {k: v for k, v in part.stats.items() if isinstance(v, (int, float, str, bool))}
         provenance = {

@@ -37,6 +37,7 @@ def solve_mpqp(
     tol=1e-6,
     max_regions=None,
     time_limit=None,
+    started=None,
     progress=None,
     repair_samples=2000,
     seed=0,
@@ -73,6 +74,9 @@ def solve_mpqp(
         Raise :class:`BuildLimitError` once more regions than this are found.
     time_limit : float, optional
         Seconds; raise :class:`BuildLimitError` when exceeded.
+    started : float, optional
+        The ``time.perf_counter()`` from which ``time_limit`` counts (default: this call), for
+        a caller whose build began with work of its own.
     progress : callable, optional
         ``progress(regions_found, queue_length, elapsed_s)``, called about every 0.2 s.
     repair_samples : int
@@ -135,6 +139,7 @@ def solve_mpqp(
             check_samples,
             coverage,
             executor,
+            started,
         )
 
 
@@ -226,9 +231,10 @@ def _check(H, F, G, W, S, lower, upper, c):
 
 def _solve(
     H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
-    workers, cover=None, check_samples=1000, coverage=None, executor=None,
+    workers, cover=None, check_samples=1000, coverage=None, executor=None, started=None,
 ):
     t0 = time.perf_counter()
+    t_limit = t0 if started is None else started  # (time_limit counts from here)
     H, F, G, W, S, lower, upper, c = _check(H, F, G, W, S, lower, upper, c)
     if coverage is not None and not 0.0 < coverage <= 1.0:
         raise ValueError(f"coverage must be in (0, 1], got {coverage!r}")
@@ -256,7 +262,7 @@ def _solve(
     if not nrm.infeasible:
         t_rows = time.perf_counter()
         keep = _possible_rows(nrm, counter, _time_check(
-            t0, time_limit, "while finding the rows that can be active (no region found yet)"))
+            t_limit, time_limit, "while finding the rows that can be active (no region found yet)"))
         stats_extra["rows_seconds"] = time.perf_counter() - t_rows
         if keep is not None:
             nrm = _restrict(nrm, keep)
@@ -272,14 +278,15 @@ def _solve(
                      rays=np.random.default_rng(12345).standard_normal((_RAYS_PER_DIM * n, n)))
         try:
             with _Pool(workers, executor) as pool:
-                _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
-                _repair(nrm, tol, counter, limits, t0, state, fin, pool, repair_samples, seed)
+                _explore(nrm, tol, counter, limits, t_limit, seeds, state, fin, pool)
+                _repair(nrm, tol, counter, limits, t_limit, state, fin, pool, repair_samples,
+                        seed)
                 if cover is not None and len(cover):
                     _cover(nrm, counter, state, fin, cover, _time_check(
-                        t0, time_limit, "while covering the closed loop's states"))
+                        t_limit, time_limit, "while covering the closed loop's states"))
                 # Last: it is the one stage that stops at the limits instead of raising.
                 if coverage is not None:
-                    refined = _refine(nrm, counter, limits, t0, state, fin, pool,
+                    refined = _refine(nrm, counter, limits, t_limit, state, fin, pool,
                                       float(coverage), seed)
                     # (stats hold finite numbers only: the cache stores and checks them)
                     refine_stopped = refined.pop("refine_stopped")
