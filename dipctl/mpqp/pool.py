@@ -3,7 +3,6 @@ workers of a Dask cluster (:mod:`dipctl.executor`), which get the problem scatte
 
 from __future__ import annotations
 
-import math
 import threading
 
 
@@ -112,8 +111,9 @@ class _Pool:
                 stack.close()
                 raise
         _, session, task, token = self.dask
-        size = max(1, min(self.DASK_CHUNK, math.ceil(len(items) / (4 * session.threads))))
-        bounds = [(lo, min(len(items), lo + size)) for lo in range(0, len(items), size)]
+        from dipctl.executor import chunk_size, chunks
+
+        bounds = chunks(len(items), chunk_size(len(items), session.threads, cap=self.DASK_CHUNK))
         args = [(task, token, fn, items[lo:hi]) for lo, hi in bounds]
 
         def describe(i):
