@@ -111,7 +111,7 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
     lo, hi = cart_limits
     r = np.zeros(t.size) if setpoint is None else np.asarray(setpoint, float).reshape(-1)
     cart_error = x[:, 0] - r
-    du = np.abs(np.diff(np.r_[0.0, u]))
+    du = input_steps(u)
     return {
         "cart_peak_m": peak,
         "cart_overshoot_m": overshoot,
@@ -129,6 +129,12 @@ def compute_metrics(t, x, u, step_times, *, window_start: float = 0.0,
         "cart_rms_error_m": float(np.sqrt(np.mean(cart_error ** 2))),
         "du_peak": float(du.max(initial=0.0)),
     }
+
+
+def input_steps(u) -> np.ndarray:
+    """|u_k - u_(k-1)| per sample, N, shape (n,), with u_(-1) = 0 (the plant at rest before the
+    run, as the QP's previous input at the first sample)."""
+    return np.abs(np.diff(np.r_[0.0, np.asarray(u, float)]))
 
 
 def estimate_metrics(x, x_est) -> dict:

@@ -616,6 +616,8 @@ def tracking_figure(runs: dict, *, title: str = "", rate_bound=None, cart_limits
     cart_limits : (float, float), optional
         Drawn when the cart comes near them.
     """
+    from dipctl.metrics import input_steps
+
     plt = _pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True, layout="constrained")
     ref = next(iter(runs.values()))
@@ -626,8 +628,7 @@ def tracking_figure(runs: dict, *, title: str = "", rate_bound=None, cart_limits
         kw["label"] = LABELS.get(name, name)
         axes[0].plot(run.t, run.x[:, 0], **kw)
         axes[1].plot(run.t, 1e3 * (run.x[:, 0] - run.setpoint), **kw)
-        du = np.abs(np.diff(np.r_[0.0, run.u]))
-        axes[2].plot(run.t[:-1], du, **kw)
+        axes[2].plot(run.t[:-1], input_steps(run.u), **kw)
     if cart_limits is not None:
         peak = max(np.abs(r.x[:, 0]).max() for r in runs.values())
         for lim in cart_limits:
