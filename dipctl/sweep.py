@@ -230,12 +230,15 @@ def _param_sets(nominal: plant.PlantParameters, spread_pct, count, seed):
 
 class _BatchLQR:
     def __init__(self, K):
+        from dipctl.design import parameters  # (python-control: imported only when used)
+
         self.KT = np.asarray(K, float).reshape(1, -1).T  # (6, 1)
+        self.shift = parameters
         self.outside = 0
 
     def __call__(self, X, reference=0.0, u_prev=0.0):
         # u = -K (x - r e_cart): the LQR tracks the cart setpoint by shifting its state
-        return -((X - np.asarray(reference)[..., None] * np.eye(X.shape[1])[0]) @ self.KT)[:, 0]
+        return -(self.shift(X, reference) @ self.KT)[:, 0]
 
 
 class _BatchEMPC:
