@@ -63,9 +63,14 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
    through it); the bounding box (at most 2·nθ LPs: none for a box face a ray hit first) is
    kept for the point-location tree, decides the box's own faces, and drops every row that
-   holds on all of it; every other row gets one LP (max of its left-hand side over the other
-   rows; the maximiser gives the way out). The law z(θ) is computed in the original
-   coordinates by a null-space KKT solve with iterative refinement in extended precision.
+   holds on all of it; daqp's ``minrep`` (in C) names the rows whose plane meets the region,
+   which are kept with no LP; each row it calls redundant is proved so by one nearly parallel
+   row and the bounding box (a weak-duality bound, no LP) or by one LP over the rows minrep
+   kept (a superset of the region: its maximum bounds the true one), and kept otherwise, so a
+   facet is never dropped whatever minrep answers. Every facet's way out is checked against the
+   kept rows. On both-constraints-case1 this takes 81 instead of 274 LPs a region. The law
+   z(θ) is computed in the original coordinates by a null-space KKT solve with iterative
+   refinement in extended precision.
 
 LPs are solved by daqp (a dual active-set solver in C, here in its proximal-point LP mode): a
 call costs ~12-50 µs against ~4 ms for scipy's ``linprog(method="highs")`` (~1 ms through HiGHS's

@@ -15,6 +15,8 @@ _RAYS_PER_DIM = 16
 #: The box's rows [I; -I], and constant vectors, by dimension (no per-region allocation).
 _BOX_ROWS = {n: np.vstack([np.eye(n), -np.eye(n)]) for n in range(1, 64)}
 _ONES = {m: np.ones(m) for m in range(2, 128, 2)}
+#: Pairs of rows tried by _pair_redundant: those with a cosine above this.
+_PAIR_COS = 0.8
 _MINUS_ONES = {m: np.full(m, -1, dtype=np.int64) for m in range(2, 128, 2)}
 
 
@@ -32,9 +34,13 @@ def _minimal_rows(R, r, n, counter, rays, ball):
        θ̃_j ≤ 1 is redundant iff max θ̃_j over the polytope is below 1 (the polytope is
        convex, so if leaving the face out let θ̃_j exceed 1, the polytope itself would reach
        θ̃_j = 1); likewise for -1 and for several faces at once.
-    5. Each row of R still undecided is dropped iff max R_i θ̃ over the other remaining rows
-       is below r_i (minus _REDUNDANCY_SLOP): one small LP each; a dropped row leaves the later
-       tests too (dropping a redundant row does not change the polytope).
+    5. daqp's ``minrep`` (one least-distance solve per row, in C) over the rows left: a row
+       whose plane it finds meeting the polytope is kept with no LP.
+    6. Each row minrep calls redundant (its tolerances are loose: it can be a shallow facet)
+       is dropped only when proved redundant: by one nearly parallel kept row and the bounding
+       box (:func:`_pair_redundant`, vectorised), or by an LP: max R_i θ̃ over the rows minrep
+       keeps (a superset of the polytope, so its maximum bounds the true one) below r_i minus
+       _REDUNDANCY_SLOP. Otherwise it stays: whatever minrep answers, no facet is dropped.
 
     ``rays``: the directions, shape (k, n), the same for every region (so that the result does
     not depend on the order in which regions are processed).
@@ -44,8 +50,10 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     (point, direction, reach) with shapes (k, n), (k, n), (k,) for the k kept rows: a point
     on the facet, a direction that leaves through it (R_i · direction = 1: one unit of distance
     to the facet per unit of step) and how far (in that distance) the step stays inside all the
-    other rows. They come free with the certificates: the ray that hit the facet first, or the
-    segment from the centre to the redundancy LP's maximiser (which satisfies every other row).
+    other rows (0 when unknown: then the point is the centre's projection on the plane). They
+    come free with the certificates, the ray that hit the facet first or the segment from the
+    centre towards an LP's maximiser, and are checked against the kept rows
+    (:func:`_checked_exits`).
     """
     need = r - np.abs(R).sum(axis=1) < 0
     Rn = np.concatenate([R[need], _BOX_ROWS[n]])
@@ -73,47 +81,114 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     # a facet, so the bounding box reaches it with no LP.
     face_hit = facet[k - 2 * n :].copy()
     facet[k - 2 * n :] = True
-    # Exits: by default the centre's projection on the row's plane, along the normal (used only
-    # where no certificate below gives a better one); for the rows a ray hit first, that ray.
+    # Exits (checked at the end): by default the centre's projection on the row's plane, along
+    # the normal; for the rows a ray hit first, that ray.
     ex_pt = cc + slack[:, None] * Rn
     ex_dir = Rn.copy()
-    ex_reach = np.zeros(k)
     hit_rays = np.flatnonzero(clear)
     rows_hit = first[hit_rays]
     sp = speed[hit_rays, rows_hit][:, None]
     ex_pt[rows_hit] = cc + tmin[hit_rays][:, None] * rays[hit_rays]
     ex_dir[rows_hit] = rays[hit_rays] / sp
-    ex_reach[rows_hit] = (tnext[hit_rays] - tmin[hit_rays]) * sp[:, 0]
     # The bounding box first (it does not depend on which rows are redundant): a row that
     # holds on the whole bounding box is redundant with no LP of its own.
     bbox = _bbox(Rn, rn, n, counter, face_hit)
     bb_c, bb_h = 0.5 * (bbox[1] + bbox[0]), 0.5 * (bbox[1] - bbox[0])
     loose = Rn @ bb_c + np.abs(Rn) @ bb_h <= rn - _REDUNDANCY_SLOP
     alive &= facet | ~loose
-    for i in np.flatnonzero(~facet & ~loose):
-        # Row i is redundant iff max R_i θ̃ over the other (alive) rows is ≤ r_i. The LP can
-        # be off by a few 1e-7 on thin slabs, so a row is dropped only when the maximum is
-        # below r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet
-        # is never dropped.
-        alive[i] = False
-        x, ok = _lp_min(Rn[alive], rn[alive], -Rn[i], n, counter)
-        if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
-            alive[i] = True
-            rise = Rn[i] @ (x - cc)
-            if ok and rise > slack[i] > 0:
-                ex_dir[i] = (x - cc) / rise
-                ex_pt[i] = cc + slack[i] * ex_dir[i]
-                ex_reach[i] = rise - slack[i]
+    # daqp's minrep (one least-distance solve per row, in C: ~10 µs a row against ~90 µs for an
+    # LP through Python) names the rows whose plane meets the polytope: those are kept with no
+    # LP of their own (a redundant row it keeps by its loose tolerances is harmless). A row it
+    # calls redundant may be a shallow facet, so each of those is proved redundant, or kept:
+    undecided = ~facet & alive
+    if undecided.any():
+        sub = np.flatnonzero(alive)
+        red = daqp.minrep(np.ascontiguousarray(Rn[sub]), rn[sub])
+        undecided[sub[red == 0]] = False
+        # The LPs below run over the rows minrep keeps (and the certified facets): a superset
+        # of the polytope, so a maximum below r_i there proves row i redundant here too.
+        ref = alive & ~undecided
+        alive[undecided] = False
+        undecided[undecided] = ~_pair_redundant(Rn[undecided], rn[undecided], Rn[ref], rn[ref],
+                                                bb_c, bb_h)
+        Rr, rr = Rn[ref], rn[ref]
+        for i in np.flatnonzero(undecided):
+            # Row i is redundant iff max R_i θ̃ over the polytope is ≤ r_i. The LP can be off by
+            # a few 1e-7 on thin slabs, so a row is dropped only when the maximum is below
+            # r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet is
+            # never dropped.
+            x, ok = _lp_min(Rr, rr, -Rn[i], n, counter)
+            if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
+                alive[i] = True
+                rise = Rn[i] @ (x - cc)
+                if ok and rise > slack[i] > 0:
+                    ex_dir[i] = (x - cc) / rise
+                    ex_pt[i] = cc + slack[i] * ex_dir[i]
     alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
-    exits = (ex_pt[alive], ex_dir[alive], ex_reach[alive])
+    exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], cc, slack[alive])
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
         # up to their feasibility tolerances).
         cc, rad = _refine_radius(Rm, rm, n, counter, cc, rad)
     return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), exits
+
+
+def _pair_redundant(A, a, B, b, bb_c, bb_h):
+    """Rows of ``A θ̃ ≤ a`` (k, n) proved redundant, (k,) bool, each by one row of ``B θ̃ ≤ b``
+    (p, n) and the bounding box (centre ``bb_c``, half-widths ``bb_h``), with no LP.
+
+    For y ≥ 0 and θ̃ in the box and in {B_j θ̃ ≤ b_j}: A_i θ̃ = y B_j θ̃ + (A_i - y B_j) θ̃ ≤
+    y b_j + (A_i - y B_j)·bb_c + |A_i - y B_j|·bb_h, a weak-duality bound with one multiplier,
+    here y = A_i·B_j. A row whose bound is below a_i - _REDUNDANCY_SLOP for some j holds
+    strictly on the polytope. Only nearly parallel pairs (cosine above _PAIR_COS: the next
+    step's cart bound beside this step's) are tried: on both-constraints-case1 they hold 94 %
+    of the proofs that all pairs give, and those prove about half of the redundant rows."""
+    cos = A @ B.T  # (k, p); unit rows
+    I, J = np.nonzero(cos > _PAIR_COS)
+    y = cos[I, J]
+    D = A[I] - y[:, None] * B[J]  # (pairs, n)
+    bound = (A @ bb_c - a + _REDUNDANCY_SLOP)[I] + y * (b - B @ bb_c)[J] + np.abs(D) @ bb_h
+    out = np.zeros(len(a), dtype=bool)
+    out[I[bound <= 0.0]] = True
+    return out
+
+
+def _checked_exits(R, r, pt, dr, cc, slack):
+    """The kept rows' exits (point, direction, reach), each checked against the kept rows
+    ``R θ̃ ≤ r`` (k, n): the point must lie on its own row's plane and inside the others (to
+    1e-9), else the centre's projection along the normal is tried; the reach is recomputed,
+    how far along the direction (in distance to the facet) the step stays inside the others,
+    0 where neither point passes. The candidates (rays, the LPs' maximisers over a superset of
+    the rows, the normal) need not satisfy the rows found later, so every one is checked."""
+    k = len(r)
+    reach = np.zeros(k)
+    fallback = np.zeros(k, dtype=bool)
+    for attempt in range(2):
+        if attempt:
+            rows = np.flatnonzero(fallback)
+            pt[rows] = cc + slack[rows, None] * R[rows]
+            dr[rows] = R[rows]
+        else:
+            rows = np.arange(k)
+        if not len(rows):
+            break
+        own = np.zeros((len(rows), k), dtype=bool)
+        own[np.arange(len(rows)), rows] = True
+        gap = r[None, :] - pt[rows] @ R.T  # (q, k): each point's slack in every row
+        speed = dr[rows] @ R.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = gap / speed
+        t[own | (speed <= 1e-12)] = np.inf
+        inside = ~np.any((gap < -1e-9) & ~own, axis=1)
+        onplane = np.abs(gap[own]) <= 1e-9
+        ok = inside & onplane
+        reach[rows[ok]] = np.maximum(t[ok].min(axis=1), 0.0)
+        reach[rows[~ok]] = 0.0
+        fallback[rows[~ok]] = attempt == 0
+    return pt, dr, reach
 
 
 def _bbox(R, r, n, counter, face_hit=None):

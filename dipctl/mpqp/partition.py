@@ -10,7 +10,7 @@ import numpy as np
 from dipctl import regions as _regions
 
 #: Version of the engine (part of the cache key the lead computes).
-ENGINE_VERSION = "3"
+ENGINE_VERSION = "4"
 
 
 class BuildLimitError(RuntimeError):

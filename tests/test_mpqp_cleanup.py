@@ -1,0 +1,94 @@
+"""Tests of a kept region's clean-up (dipctl.mpqp.cleanup): redundant rows removed, facets
+kept, exits on their facets, against HiGHS LPs row by row (an independent reference)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from dipctl.mpqp.cleanup import _minimal_rows, _pair_redundant
+from dipctl.mpqp.lp import _Counter, _region_radius
+
+
+def _polytope(seed, n=4, k=40):
+    """Unit rows R θ ≤ r around the origin, with redundant rows of the three kinds the
+    clean-up meets: loose ones, near-parallel copies shifted outwards (the next step's cart
+    bound beside this step's) and positive combinations of two rows, shifted outwards."""
+    rng = np.random.default_rng(seed)
+    R = rng.standard_normal((k, n))
+    R /= np.linalg.norm(R, axis=1)[:, None]
+    r = rng.uniform(0.05, 0.6, k)
+    near = R[:8] + 1e-3 * rng.standard_normal((8, n))
+    nn = np.linalg.norm(near, axis=1)
+    comb = R[8:14] + R[14:20]
+    nc = np.linalg.norm(comb, axis=1)
+    R = np.vstack([R, near / nn[:, None], comb / nc[:, None], np.eye(n)])
+    r = np.concatenate([r, (r[:8] + 0.01) / nn, (r[8:14] + r[14:20] + 0.01) / nc,
+                        np.full(n, 5.0)])
+    order = rng.permutation(len(r))
+    return R[order], r[order]
+
+
+def _lp_max(R, r, i, n):
+    """max R_i θ over the other rows and the box [-1, 1]ⁿ, by HiGHS."""
+    others = np.delete(np.arange(len(r)), i)
+    res = linprog(-R[i], A_ub=R[others], b_ub=r[others], bounds=[(-1.0, 1.0)] * n,
+                  method="highs", options={"primal_feasibility_tolerance": 1e-10,
+                                           "dual_feasibility_tolerance": 1e-10})
+    assert res.status == 0
+    return -res.fun
+
+
+@pytest.mark.parametrize("minrep", ["daqp", "all redundant", "random"])
+@pytest.mark.parametrize("seed", range(4))
+def test_facets_kept_redundant_rows_dropped(seed, minrep, monkeypatch):
+    # daqp.minrep only saves LPs: whatever it answers (here also a minrep that calls every row
+    # redundant, or answers at random), the LPs behind it keep every facet.
+    import daqp
+
+    if minrep != "daqp":
+        rng = np.random.default_rng(seed)
+        monkeypatch.setattr(daqp, "minrep", lambda A, b: (
+            np.ones(len(b), dtype=np.intc) if minrep == "all redundant"
+            else rng.integers(0, 2, len(b)).astype(np.intc)))
+    n = 4
+    R, r = _polytope(seed, n)
+    counter = _Counter()
+    ball = _region_radius(R, r, n, counter)
+    rays = np.random.default_rng(12345).standard_normal((16 * n, n))
+    Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
+    kept = set(src[src >= 0].tolist())
+    depth = np.array([_lp_max(R, r, i, n) - r[i] for i in range(len(r))])
+    facets = set(np.flatnonzero(depth > 1e-7).tolist())
+    assert facets <= kept  # no facet dropped
+    assert all(depth[i] <= 1e-6 for i in set(range(len(r))) - kept)  # dropped: redundant
+    if minrep == "daqp":
+        # (a slightly redundant row may stay; a wrong minrep only costs redundant rows kept)
+        assert len(kept - facets) <= 2
+    assert len(facets) < len(r) - 10  # the polytope has redundant rows to drop
+    # Exits with a reach lie on their facet, inside every other kept row, and the step of
+    # `reach` along the direction stays inside them too.
+    for q in np.flatnonzero((src >= 0) & (reach > 0)):
+        assert Rm[q] @ pt[q] == pytest.approx(rm[q], abs=1e-9)
+        assert Rm[q] @ dr[q] == pytest.approx(1.0, abs=1e-9)
+        others = np.delete(np.arange(len(rm)), q)
+        for x in (pt[q], pt[q] + 0.999 * reach[q] * dr[q]):
+            assert np.all(Rm[others] @ x <= rm[others] + 1e-9)
+    assert np.all(bbox[0] <= cc) and np.all(cc <= bbox[1])
+
+
+def test_pair_redundant_proves_only_implied_rows():
+    # A = the next step's bound: nearly parallel to B's row and further out (implied on the
+    # box [-1, 1]²), or further in (not implied): only the first is proved.
+    B = np.array([[1.0, 0.0]])
+    b = np.array([0.5])
+    a_dir = np.array([1.0, 0.01]) / np.hypot(1.0, 0.01)
+    A = np.vstack([a_dir, a_dir])
+    a = np.array([0.52, 0.48])
+    bb_c, bb_h = np.zeros(2), np.ones(2)
+    assert _pair_redundant(A, a, B, b, bb_c, bb_h).tolist() == [True, False]
+    # Within the bound's slack (1e-6) nothing is proved: 0.5 + 0.01 / |a_dir| is the true max.
+    edge = (0.5 + 0.01) / np.hypot(1.0, 0.01)
+    assert not _pair_redundant(A[:1], np.array([edge]), B, b, bb_c, bb_h)[0]
+    assert _pair_redundant(A[:1], np.array([edge + 2e-6]), B, b, bb_c, bb_h)[0]
