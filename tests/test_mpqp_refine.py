@@ -118,3 +118,67 @@ def test_a_partition_built_to_a_target_is_cached_and_read_back(tmp_path):
     stats = again.partition.stats
     assert stats["coverage_met"] and stats["coverage_target"] == 0.999
     assert plain.key != first.key
+
+
+def _bounded_problem():
+    """min ½z² s.t. z ≥ θ1 and z ≤ -1 - θ1 (θ2 not in the problem) over θ in [-1, 1]²: feasible
+    iff θ1 ≤ -1/2, so the feasible set's border is the line θ1 = -1/2 inside the box, and 3/4
+    of the box is infeasible; the law is z = -1 - θ1 there (the second row active)."""
+    H = np.array([[1.0]])
+    F = np.zeros((1, 2))
+    G = np.array([[-1.0], [1.0]])
+    W = np.array([0.0, -1.0])
+    S = np.array([[-1.0, 0.0], [-1.0, 0.0]])
+    return H, F, G, W, S, -np.ones(2), np.ones(2)
+
+
+def test_the_outer_bound_is_the_feasible_sets_border(monkeypatch):
+    # The walk names the facet θ1 = -1/2 of the region as bounding the feasible set;
+    # the refinement's outer bound is that line, so samples beyond it cost no QP.
+    import dipctl.mpqp.refine as refine
+
+    seen = {}
+    real = refine._outer
+
+    def spy(boundary, counter, n):
+        seen["bound"] = real(boundary, counter, n)
+        return seen["bound"]
+
+    monkeypatch.setattr(refine, "_outer", spy)
+    H, F, G, W, S, lo, hi = _bounded_problem()
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    B, b = seen["bound"]
+    assert part.stats["coverage_met"]
+    assert B.shape == (1, 2)
+    np.testing.assert_allclose(B[0], [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(b, [-0.5], atol=1e-12)
+    assert part.evaluate(np.array([[-0.75, 0.3]]))[0, 0] == pytest.approx(-0.25, abs=1e-12)
+    # Without the bound every sample gets a QP: 3/4 of the box is infeasible here, so the
+    # refinement's QPs drop by about that share with it.
+    monkeypatch.setattr(refine, "_outer", lambda boundary, counter, n: (np.zeros((0, n)),
+                                                                          np.zeros(0)))
+    plain = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    assert plain.stats["coverage_met"] and plain.n_regions == part.n_regions
+    assert part.stats["refine_samples"] == plain.stats["refine_samples"]
+    assert part.stats["qps"] < 0.5 * plain.stats["qps"]
+
+
+def test_a_border_row_that_cuts_feasible_parameters_is_not_used():
+    # A facet wrongly reported as bounding the feasible set (θ1 ≤ -3/4 cuts the feasible
+    # states -3/4 < θ1 ≤ -1/2) fails its confirming QP and is left out of the outer bound.
+    from dipctl.mpqp.lp import _Counter
+    from dipctl.mpqp.normalise import _normalise
+    from dipctl.mpqp.refine import _outer
+    from dipctl.mpqp.walk import _TASK
+
+    H, F, G, W, S, lo, hi = _bounded_problem()
+    _TASK.update(nrm=_normalise(H, F, G, W, S, np.zeros(1), lo, hi))
+    try:
+        row = np.array([1.0, 0.0])
+        good = (row, -0.5, np.array([-0.5, 0.3]))
+        bad = (row, -0.75, np.array([-0.75, 0.3]))
+        B, b = _outer([good, bad, good], _Counter(), 2)
+    finally:
+        _TASK.clear()
+    np.testing.assert_allclose(b, [-0.5])
+    assert B.shape == (1, 2)

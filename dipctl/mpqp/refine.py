@@ -43,7 +43,9 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
 
     Each batch of ``_BATCH`` uniform parameters of the scaled box (seeded by ``seed``; a stream
     of its own, independent of the repair samples and of :func:`~dipctl.mpqp.check.check_partition`)
-    gets one QP per parameter (in ``pool``'s workers): infeasible ones do not count; a feasible
+    gets one QP per parameter (in ``pool``'s workers) unless it lies beyond the walk's border
+    facets (:func:`_outer`; ~70 % of the box on both-constraints-case1, so ~3x fewer QPs):
+    infeasible ones do not count; a feasible
     one is covered when the region of its optimal active set (or, failing that, any region)
     holds it. The batch's misses, counted before anything is added, are its measurement; then
     each distinct active set among them is evaluated with the thinness threshold of the cover
@@ -74,11 +76,13 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
     seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
+    B, b = _outer(state.get("boundary", ()), counter, n)
     while stopped is None:
         th = rng.uniform(-1.0, 1.0, size=(_BATCH, n))
         drawn += _BATCH
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]  # parameter-only rows fail: infeasible
+        th = th[np.all(th @ B.T <= b + _OUTER_EPS, axis=1)]  # beyond the border: infeasible
         masks = []
         for mask, lps, qps in pool.map(_step_active_set, th):
             counter.lps += lps
@@ -137,6 +141,42 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         "refine_stopped": stopped,
         "refine_trace": trace,
     }
+
+
+#: A parameter beyond a border facet by more than this (scaled units) is infeasible with no QP;
+#: those closer get their QP (the facet rows are exact to rounding, ~1e-12).
+_OUTER_EPS = 1e-7
+#: How far beyond a border facet the one QP that confirms it is solved (scaled units).
+_OUTER_STEP = 1e-6
+
+
+def _outer(boundary, counter, n):
+    """An outer bound ``B θ̃ ≤ b`` (shapes (k, n), (k,)) of the QP's feasible parameters, from the
+    facets of kept regions that bound the feasible set (``boundary``: (row, rhs, point) from the
+    walk; :func:`~dipctl.mpqp.candidate._neighbours` names no region beyond them).
+
+    The feasible set is convex, so the hyperplane of such a facet supports it. Each distinct
+    row (to 1e-9) is still confirmed by one QP just beyond its facet's point, and dropped if
+    that is feasible (a degenerate facet): the bound then rests on a QP, not on theory alone.
+    """
+    rows, seen = [], set()
+    for row, rhs, pt in boundary:
+        key = tuple(np.round(np.append(row, rhs), 9))
+        if key in seen:
+            continue
+        seen.add(key)
+        x = pt + (rhs - row @ pt + _OUTER_STEP) * row
+        if np.any(np.abs(x) > 1.0):
+            continue  # (beyond the box: nothing to confirm it with, and no sample goes there)
+        mask, lps, qps = _step_active_set(x)
+        counter.lps += lps
+        counter.qps += qps
+        if mask is None:
+            rows.append(np.append(row, rhs))
+    if not rows:
+        return np.zeros((0, n)), np.zeros(0)
+    A = np.asarray(rows)
+    return A[:, :n], A[:, n]
 
 
 def _met(history, target):

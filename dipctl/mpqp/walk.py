@@ -40,8 +40,9 @@ def _task(item, tol=None):
     ``item`` = (mask, point or None), see :func:`~dipctl.mpqp.candidate._candidate`.
 
     Returns (mask, status, region or None, lps, qps); region = (act, Rm, rm, centre, radius,
-    bbox, law, facets) with facets = [(candidate masks, exit point, exit direction, reach),
-    ...] (see :func:`~dipctl.mpqp.cleanup._minimal_rows`).
+    bbox, law, facets) with facets = [(candidate masks, exit point, exit direction, reach,
+    row of Rm), ...] (see :func:`~dipctl.mpqp.cleanup._minimal_rows`); no candidate: the facet
+    bounds the feasible set (:func:`~dipctl.mpqp.candidate._neighbours`).
     """
     nrm, rays = _TASK["nrm"], _TASK["rays"]
     tol = _TASK["tol"] if tol is None else tol
@@ -54,8 +55,8 @@ def _task(item, tol=None):
         n = nrm.E.shape[1]
         Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
         law = _affine_law(*_TASK["qp"], nrm.rows[act])
-        facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q])
-                  for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
+        facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q],
+                   q) for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
         region = (act, Rm, rm, cc, rad, bbox, law, facets)
     return mask, status, region, counter.lps, counter.qps
 
@@ -76,6 +77,7 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
     """
     max_regions, time_limit, progress = limits
     visited = state["visited"]
+    boundary = state.setdefault("boundary", [])  # (row, rhs, point) of facets on the border
     frontier = [(mk, None) for mk in sorted({sum(1 << i for i in s) for s in seeds})
                 if mk not in visited]
     deferred = []  # facets waiting for their candidates' statuses
@@ -110,14 +112,17 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
             if region is not None:
                 act, Rm, rm, cc, rad, bbox, law, facets = region
                 fin.add(Rm, rm, act, bbox, cc, rad, law)
-                for item in facets:
-                    cands = item[0]
-                    if not cands or any(visited.get(cm) == _KEPT for cm in cands):
+                for cands, pt, dr, reach, q in facets:
+                    if not cands:
+                        # (the refinement's outer bound of the feasible set, refine._outer)
+                        boundary.append((Rm[q], rm[q], pt))
+                        continue
+                    if any(visited.get(cm) == _KEPT for cm in cands):
                         continue
                     for cm in cands:
                         if cm not in visited:
-                            nxt.setdefault(cm, item[1])
-                    deferred.append(item)
+                            nxt.setdefault(cm, pt)
+                    deferred.append((cands, pt, dr, reach))
             check_limits(len(nxt))
         # Facets whose candidates are all decided now: cross those without a kept neighbour.
         points, waiting = [], []
