@@ -15,41 +15,57 @@ COVERAGE_WARN = 0.99
 #: Infeasible sampled parameters checked at most for a region that holds them (each costs a
 #: product with every row: ~2 ms on the 1,677-region partition).
 CHECK_INFEASIBLE = 250
+#: Partitions with at most this many (rows x samples) locate every sample at once.
+_LOCATE_ALL_ENTRIES = 20_000_000
 #: Chebyshev centres checked at most (chosen at random beyond that).
 CHECK_CENTRES = 500
 
 
 def _certify(part, r, theta, rtol):
-    """True when region r's law at θ is a KKT point of the QP at θ, in the problem's own
-    units: every row met, stationarity over the region's active rows with non-negative
-    multipliers (a non-negative least-squares fit, so a degenerate vertex, where the least-norm
-    multipliers may be negative, is certified by any valid choice), each to ``rtol`` relative
-    to the terms' sizes. Independent of the engine's normalisation, so it catches what
-    ill-conditioning breaks."""
-    z = part.law_F[r] @ theta + part.law_g[r]
-    if not np.all(np.isfinite(z)):
-        return False
+    """True when region r's law at θ (ntheta,) is a KKT point of the QP at θ (see
+    :func:`_certify_many`)."""
+    return bool(_certify_many(part, r, np.atleast_2d(theta), rtol)[0])
+
+
+def _certify_many(part, r, thetas, rtol):
+    """Whether region r's law at each θ of ``thetas`` (q, ntheta) is a KKT point of the QP at
+    θ, (q,) bool, in the problem's own units: every row met, stationarity over the region's
+    active rows with non-negative multipliers, each to ``rtol`` relative to the terms' sizes.
+    The multipliers are the least-squares ones (all points at once); where one is negative (a
+    degenerate vertex, where the least-norm multipliers may be negative) a non-negative
+    least-squares fit decides instead, so any valid choice certifies. Independent of the
+    engine's normalisation, so it catches what ill-conditioning breaks."""
+    Th = thetas.T  # (ntheta, q)
+    Z = part.law_F[r] @ Th + part.law_g[r][:, None]  # (nz, q)
+    ok = np.all(np.isfinite(Z), axis=0)
     G, H = part.G, part.H
-    rhs = part.W + part.S @ theta
+    rhs = part.W[:, None] + part.S @ Th
     # A row's natural size: |G_i|₁ |z|∞ (not |G_i| |z| term by term, which is ~0 for a row
     # like eps >= 0 at eps = 0 and would turn a rounding of 1e-17 into a violation).
-    zmax = max(1.0, float(np.abs(z).max(initial=0.0)))
-    scale = (np.abs(G).sum(axis=1) * zmax + np.abs(part.W) + np.abs(part.S) @ np.abs(theta)
-             + 1e-300)
-    if np.max((G @ z - rhs) / scale, initial=-np.inf) > rtol:
-        return False
-    grad = H @ z + part.F @ theta + part.c
-    gscale = np.abs(H) @ np.abs(z) + np.abs(part.F) @ np.abs(theta) + np.abs(part.c)
+    with np.errstate(invalid="ignore"):
+        zmax = np.maximum(1.0, np.abs(Z).max(axis=0, initial=0.0))
+        scale = (np.abs(G).sum(axis=1)[:, None] * zmax[None, :] + np.abs(part.W)[:, None]
+                 + np.abs(part.S) @ np.abs(Th) + 1e-300)
+        ok &= np.max((G @ Z - rhs) / scale, axis=0, initial=-np.inf) <= rtol
+    grad = H @ Z + part.F @ Th + part.c[:, None]
+    gscale = np.abs(H) @ np.abs(Z) + np.abs(part.F) @ np.abs(Th) + np.abs(part.c)[:, None]
     act = part.active[r]
     if act.any():
-        from scipy.optimize import nnls
+        Ga = G[act].T  # (nz, na)
+        lam = np.linalg.lstsq(Ga, -np.where(np.isfinite(grad), grad, 0.0), rcond=None)[0]
+        neg = np.flatnonzero(ok & np.any(lam < 0.0, axis=0))
+        if len(neg):
+            from scipy.optimize import nnls
 
-        lam = nnls(G[act].T, -grad)[0]
-        resid = grad + G[act].T @ lam
-        gscale = gscale + np.abs(G[act].T) @ np.abs(lam)
+            for q in neg:
+                lam[:, q] = nnls(Ga, -grad[:, q])[0]
+        resid = grad + Ga @ lam
+        gscale = gscale + np.abs(Ga) @ np.abs(lam)
     else:
         resid = grad
-    return bool(np.all(np.abs(resid) <= rtol * np.maximum(gscale, 1e-300)))
+    with np.errstate(invalid="ignore"):
+        ok &= np.all(np.abs(resid) <= rtol * np.maximum(gscale, 1e-300), axis=0)
+    return ok
 
 
 def _feasible(part, theta) -> bool:
@@ -90,11 +106,44 @@ def _locate_one(part, x) -> int:
         return int(locate_all(part.A, part.b, part.offsets, x[None])[0])
 
 
+def _locate_by_active_set(part, U, feasible):
+    """Regions (or -1) of the parameters ``U`` (k, ntheta) on a large partition, each from its
+    QP's active set (a dictionary look-up, then the region's rows checked strictly); only those
+    it does not settle go through every row (~2 ms a point on 185,000 rows; the k-d tree of
+    Partition.locate costs ~10 ms a point on sliver partitions, the look-up ~0.1 ms). Sets
+    ``feasible`` (k,) where the QP is feasible; of the infeasible ones only the first
+    ``CHECK_INFEASIBLE`` are located (each costs a product with every row)."""
+    from dipctl.qp import QPSolver
+    from dipctl.regions import LOCATE_EPS
+
+    idx = np.full(len(U), -1, dtype=np.int64)
+    by_active = {row.tobytes(): i for i, row in enumerate(part.active)}
+    solver = QPSolver(part.H, part.F, part.c, part.G, part.W, part.S, backend="daqp")
+    infeasible_checked = 0
+    for k, x in enumerate(U):
+        if not _feasible(part, x):
+            if infeasible_checked < CHECK_INFEASIBLE:
+                idx[k] = _locate_one(part, x)
+                infeasible_checked += 1
+            continue
+        feasible[k] = True
+        sol = solver.solve(x)
+        r = (by_active.get((sol.multipliers > 0).tobytes(), -1)
+             if sol.status == "solved" else -1)
+        a, e = (part.offsets[r], part.offsets[r + 1]) if r >= 0 else (0, 0)
+        if r >= 0 and np.min(part.b[a:e] - part.A[a:e] @ x) >= -LOCATE_EPS:
+            idx[k] = r
+        else:
+            idx[k] = _locate_one(part, x)
+    return idx
+
+
 def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHECK_RTOL) -> dict:
     """A partition's check of itself: its law certified as the QP's optimum (KKT, in the
     problem's own units: :func:`_certify`) at up to ``CHECK_CENTRES`` Chebyshev centres and at
-    ``samples`` uniform parameters of the box (seeded), of which the first ``CHECK_INFEASIBLE``
-    where the QP is infeasible must lie in no region; and its coverage: the share of the
+    ``samples`` uniform parameters of the box (seeded), of which those where the QP is
+    infeasible must lie in no region (on a large partition only the first
+    ``CHECK_INFEASIBLE`` are located); and its coverage: the share of the
     uniform parameters where the QP is feasible (:func:`_feasible`) that some region holds.
 
     Returns ``check_points``, ``check_failed`` (points where the law is not certified),
@@ -108,46 +157,38 @@ def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHEC
     centres = part.chebyshev_centre.reshape(-1, part.ntheta)[which]
     U = rng.uniform(part.lower, part.upper, size=(samples, part.ntheta))
     X = np.vstack([centres, U])
-    # A centre's region is its own; a uniform parameter's is found from its QP's active set
-    # (a dictionary look-up, then the region's rows checked strictly), and only those it does
-    # not settle go through Partition.locate: the k-d tree costs ~10 ms a point on the
-    # 1,677-region sliver partition, the look-up ~0.1 ms.
+    # A centre's region is its own. On a small partition every uniform parameter is located
+    # at once (one product with every row); on a large one from its QP's active set
+    # (_locate_by_active_set).
     idx = np.full(len(X), -1, dtype=np.int64)
     idx[:n_cent] = which
     feasible = np.zeros(samples, dtype=bool)
-    if part.n_regions:
-        from dipctl.qp import QPSolver
-        from dipctl.regions import LOCATE_EPS
+    small = len(part.b) * samples <= _LOCATE_ALL_ENTRIES
+    if part.n_regions and small:
+        from dipctl.regions import locate_all
 
-        by_active = {row.tobytes(): i for i, row in enumerate(part.active)}
-        solver = QPSolver(part.H, part.F, part.c, part.G, part.W, part.S, backend="daqp")
-        unsettled = []
-        infeasible_checked = 0
-        for k, x in enumerate(U):
-            if not _feasible(part, x):
-                # No region may hold it: one that does has a law violating a row there.
-                if infeasible_checked < CHECK_INFEASIBLE:
-                    idx[n_cent + k] = _locate_one(part, x)
-                    infeasible_checked += 1
-                continue
-            feasible[k] = True
-            sol = solver.solve(x)
-            r = (by_active.get((sol.multipliers > 0).tobytes(), -1)
-                 if sol.status == "solved" else -1)
-            a, e = (part.offsets[r], part.offsets[r + 1]) if r >= 0 else (0, 0)
-            if r >= 0 and np.min(part.b[a:e] - part.A[a:e] @ x) >= -LOCATE_EPS:
-                idx[n_cent + k] = r
-            else:
-                unsettled.append(k)
-        for k in unsettled:
-            idx[n_cent + k] = _locate_one(part, U[k])
-    failed = [k for k in np.flatnonzero(idx >= 0) if not _certify(part, idx[k], X[k], rtol)]
-    in_u = (idx[n_cent:] >= 0) & feasible
+        with np.errstate(invalid="ignore", over="ignore"):
+            idx[n_cent:] = locate_all(part.A, part.b, part.offsets, U)
+    elif part.n_regions:
+        idx[n_cent:] = _locate_by_active_set(part, U, feasible)
+    ok = np.zeros(len(X), dtype=bool)
+    for r in np.unique(idx[idx >= 0]):
+        at = np.flatnonzero(idx == r)
+        ok[at] = _certify_many(part, r, X[at], rtol)
+    in_u = idx[n_cent:] >= 0
+    if small:
+        # A certified law meets every row, so its parameter is feasible; the QP decides the
+        # others (an infeasible one that a region holds fails its certificate above).
+        feasible |= in_u & ok[n_cent:]
+        for k in np.flatnonzero(~feasible):
+            feasible[k] = _feasible(part, U[k])
+    failed = np.flatnonzero((idx >= 0) & ~ok)
+    in_u &= feasible
     feasible = int(feasible.sum())
     return {
         "check_points": int(len(X)),
         "check_failed": len(failed),
-        "check_worst": None if not failed else X[failed[0]].tolist(),
+        "check_worst": None if not len(failed) else X[failed[0]].tolist(),
         "coverage": (float(in_u.sum()) / feasible) if feasible else None,
         "coverage_samples": int(samples),
         "check_seconds": time.perf_counter() - t0,
