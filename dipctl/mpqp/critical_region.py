@@ -7,6 +7,12 @@ import numpy as np
 
 from dipctl.mpqp.tolerances import _ZERO_CONST, _ZERO_ROW
 
+#: Active sets of at most this many rows have their rows formed by the compiled kernels
+#: (:mod:`dipctl.mpqp.kernels`); larger ones by numpy (:func:`_rows_numpy`). Up to 7 the
+#: kernels' products are OpenBLAS's (a fused multiply-add chain, checked bit for bit); from 8
+#: inner terms on, its dgemm switches kernels on some row counts and the bits would differ.
+_KERNEL_MAX_ACTIVE = 7
+
 
 def _region_rows(nrm, act, Kinv, with_ids=False):
     """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
@@ -24,8 +30,41 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
 
     Returns (R, r, status) with status "ok", "empty" or "lex" (non-empty only for ε = 0:
     explored, never kept); with ``with_ids`` also the origin of every row: i for λ_i
-    (i in A), m + j for the slack of constraint j, -1 for parameter-only rows.
+    (i in A), m + j for the slack of constraint j, -1 for parameter-only rows. Shapes: ``act``
+    (na,) kept-row indices, ``Kinv`` (na, na) = (M_A M_Aᵀ)⁻¹ (ignored for na = 0), R (k, nθ),
+    r (k,), ids (k,) int64.
+
+    The compiled kernels (:mod:`dipctl.mpqp.kernels`) form the rows in two calls (one numpy
+    call between them, for the norms) instead of ~25 numpy calls: the same arithmetic, the same
+    bits as :func:`_rows_numpy`, the plain numpy reference, which forms larger active sets.
     """
+    na = len(act)
+    if na > _KERNEL_MAX_ACTIVE:
+        R, r, status, ids = _rows_numpy(nrm, act, Kinv)
+        return (R, r, status, ids) if with_ids else (R, r, status)
+    from dipctl.mpqp.kernels import _region_values, _scaled_rows
+
+    m = nrm.M.shape[0]
+    a = np.asarray(act, dtype=np.int64)
+    R0, r0, ids0 = _region_values(nrm.ED, nrm.MM, nrm.TD, a, Kinv if na else _NO_KINV)
+    sumsq = np.einsum("ij,ij->i", R0, R0)
+    R, r, ids, empty, vanish = _scaled_rows(R0, r0, ids0, sumsq, m, _ZERO_ROW, _ZERO_CONST)
+    if empty:
+        return (None, None, "empty", None) if with_ids else (None, None, "empty")
+    status = "ok"
+    for pos in vanish:  # (rare: a degenerate active set)
+        if not _lex_positive(a, Kinv, nrm.MM, int(pos), int(ids0[pos]) - m):
+            status = "lex"
+            break
+    return (R, r, status, ids) if with_ids else (R, r, status)
+
+
+_NO_KINV = np.zeros((0, 0))
+
+
+def _rows_numpy(nrm, act, Kinv):
+    """:func:`_region_rows` with numpy (the reference the kernels are tested against, and the
+    path of active sets of more than ``_KERNEL_MAX_ACTIVE`` rows): (R, r, status, ids)."""
     m = nrm.M.shape[0]
     na = len(act)
     n1 = nrm.E.shape[1] + 1
@@ -54,35 +93,34 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
     any_const = const.any()
     if any_const:
         if np.any(r[const] < -_ZERO_CONST):
-            return (None, None, "empty", None) if with_ids else (None, None, "empty")
+            return None, None, "empty", None
         for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
             if pos >= m:
                 continue  # parameter-only rows never vanish (zero ones were removed)
-            if not _lex_positive(act, inact, Kinv, MA[inact], pos):
+            if not _lex_positive(act, Kinv, nrm.MM, pos, inact[pos - na] if pos >= na else -1):
                 status = "lex"
                 break
         keep = ~const
         R, r, norms = R[keep], r[keep], norms[keep]
     inv = 1.0 / norms
-    if with_ids:
-        ids = np.concatenate(
-            [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
-        )
-        return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
-    return R * inv[:, None], r * inv, status
+    ids = np.concatenate(
+        [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
+    )
+    return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
 
 
-def _lex_positive(act, inact, Kinv, MIA, pos):
-    """Sign of the perturbation term of a vanishing row (see :func:`_region_rows`)."""
+def _lex_positive(act, Kinv, MM, pos, j):
+    """Sign of the perturbation term of the vanishing row at position ``pos`` of the rows of
+    :func:`_region_rows` (before constant rows are dropped): λ_pos for pos < len(act), else
+    the slack of constraint ``j``. ``act`` (na,) int64, ``Kinv`` (na, na), ``MM`` (m, m)."""
     na = len(act)
     if pos < na:
         # λ_i = -[K⁻¹]_i (d_A + δ_A + ...): coefficients on δ at the active indices.
         coef = -Kinv[pos]
         idx = np.asarray(act)
     else:
-        j = inact[pos - na]
-        # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MIA_j K⁻¹.
-        pj = MIA[pos - na] @ Kinv if na else np.zeros(0)
+        # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MM[j, A] K⁻¹.
+        pj = MM[j, act] @ Kinv if na else np.zeros(0)
         coef = np.concatenate([[1.0], -pj])
         idx = np.concatenate([[j], np.asarray(act, dtype=np.int64)])
     order = np.argsort(idx)

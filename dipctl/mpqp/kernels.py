@@ -1,0 +1,171 @@
+"""Compiled (numba) kernels for the per-candidate work of the walk: LICQ of an active set with
+the inverse of M_A M_Aᵀ, and its critical region's rows, in one call.
+
+Why: formed with numpy, a candidate's rows cost ~175 µs on the 304-row both-constraints
+problem, almost all of it the overhead of ~25 numpy calls on small arrays; here one call does
+the same arithmetic.
+
+**The same bits as the numpy formulation** (:func:`dipctl.mpqp.critical_region._rows_numpy`,
+and the loops of :func:`dipctl.mpqp.licq._licq_factor`), so that the partitions do not change:
+
+- The Cholesky factor and its inverse are plain loops in the order of ``_licq_factor``'s, with
+  every sum started at 0.0 as Python's ``sum`` starts at 0 (so a -0.0 first term gives the same
+  +0.0). No fast-math flag is set in these kernels: LLVM neither reorders nor fuses them.
+- The two products of the rows, K⁻¹ [E_A | d_A] and M_I M_Aᵀ (K⁻¹ [E_A | d_A]), are matmuls in
+  numpy, which OpenBLAS's dgemm forms as a chain of fused multiply-adds over the inner index in
+  order, the first term a plain product (checked bit for bit on this machine's OpenBLAS 0.3.31,
+  Haswell kernels). :func:`_fma` is that fused step (the only function with LLVM's ``contract``
+  flag: a * b + c rounded once where the CPU has FMA; elsewhere BLAS does not fuse either).
+  With another BLAS the rows agree to rounding, not necessarily to the bit.
+- The rows' squared norms are left to numpy's ``einsum``, as before (its summation order is
+  its own: SIMD lanes), between the two kernels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, fastmath={"contract"})
+def _fma(a, b, c):
+    """a * b + c, fused into one rounding (an FMA instruction) where the CPU has one."""
+    return a * b + c
+
+
+@numba.njit(cache=True)
+def _licq_inverse(MM, act, tol2):
+    """(ok, K⁻¹) for K = MM[act][:, act], shape (k, k); ok False when a Cholesky diagonal
+    squared is at most ``tol2`` (LICQ fails; K⁻¹ is then not formed)."""
+    k = act.shape[0]
+    L = np.zeros((k, k))
+    Kinv = np.empty((k, k))
+    for i in range(k):
+        for j in range(i + 1):
+            s = 0.0
+            for t in range(j):
+                s += L[i, t] * L[j, t]
+            acc = MM[act[i], act[j]] - s
+            if i == j:
+                if acc <= tol2:
+                    return False, Kinv
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    # Inverse of the lower-triangular factor, then K⁻¹ = L⁻ᵀ L⁻¹.
+    Linv = np.zeros((k, k))
+    for i in range(k):
+        Linv[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            s = 0.0
+            for t in range(j, i):
+                s += L[i, t] * Linv[t, j]
+            Linv[i, j] = -s / L[i, i]
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for t in range(max(i, j), k):
+                s += Linv[t, i] * Linv[t, j]
+            Kinv[i, j] = s
+    return True, Kinv
+
+
+@numba.njit(cache=True)
+def _region_values(ED, MM, TD, act, Kinv):
+    """The affine values of the critical region of ``act`` that must be ≥ 0, as rows
+    R θ̃ ≤ r (not yet scaled; see :func:`dipctl.mpqp.critical_region._region_rows`).
+
+    ``ED`` (m, n+1) = [E | d], ``MM`` (m, m), ``TD`` (p, n+1) = [-T | t], ``act`` (na,) int64,
+    ``Kinv`` (na, na). Row q is value_q(θ̃) = X_q · [θ̃; 1] with X = [-K⁻¹ ED_A;
+    ED_I - MM[I, A] K⁻¹ ED_A; TD] (I the inactive rows in order): R = -X[:, :n], r = X[:, n].
+
+    Returns (R (m+p, n), r (m+p,), ids (m+p,)): ids are the rows' origins, i for λ_i, m + j for
+    slack_j, -1 for parameter-only rows.
+    """
+    m, n1 = ED.shape
+    n = n1 - 1
+    na = act.shape[0]
+    p = TD.shape[0]
+    total = m + p
+    R = np.empty((total, n))
+    r = np.empty(total)
+    ids = np.empty(total, np.int64)
+    # λ_A = -K⁻¹ (d_A + E_A θ̃): X = -K⁻¹ ED_A, so R = K⁻¹ E_A and r = -K⁻¹ d_A.
+    KiED = np.empty((na, n1))
+    for i in range(na):
+        for j in range(n1):
+            s = Kinv[i, 0] * ED[act[0], j]
+            for t in range(1, na):
+                s = _fma(Kinv[i, t], ED[act[t], j], s)
+            KiED[i, j] = s
+        for j in range(n):
+            R[i, j] = KiED[i, j]
+        r[i] = -KiED[i, n]
+        ids[i] = act[i]
+    # The inactive slacks ED_j - MM[j, A] K⁻¹ ED_A, in row order.
+    is_act = np.zeros(m, np.bool_)
+    for i in range(na):
+        is_act[act[i]] = True
+    q = na
+    for row in range(m):
+        if is_act[row]:
+            continue
+        for j in range(n1):
+            x = ED[row, j]
+            if na:
+                s = MM[row, act[0]] * KiED[0, j]
+                for t in range(1, na):
+                    s = _fma(MM[row, act[t]], KiED[t, j], s)
+                x = x - s
+            if j < n:
+                R[q, j] = -x
+            else:
+                r[q] = x
+        ids[q] = m + row
+        q += 1
+    for i in range(p):
+        for j in range(n):
+            R[q, j] = -TD[i, j]
+        r[q] = TD[i, n]
+        ids[q] = -1
+        q += 1
+    return R, r, ids
+
+
+@numba.njit(cache=True)
+def _scaled_rows(R, r, ids, sumsq, m, zero_row, zero_const):
+    """The rows of :func:`_region_values` that depend on θ̃, scaled to unit norm, and the
+    constant ones decided.
+
+    ``sumsq`` (k,): the squared norms of R's rows (numpy's ``einsum``, computed by the caller:
+    its summation order is numpy's own). Returns (R (k', n), r (k',), ids (k',), empty,
+    vanish): ``empty`` when a constant row is negative (beyond ``zero_const``), ``vanish`` the
+    positions q < m of the rows that vanish identically (for the lexicographic rule).
+    """
+    total, n = R.shape
+    Rs = np.empty((total, n))
+    rs = np.empty(total)
+    out_ids = np.empty(total, np.int64)
+    vanish = np.empty(total, np.int64)
+    k = 0
+    nv = 0
+    empty = False
+    for q in range(total):
+        norm = math.sqrt(sumsq[q])
+        rq = r[q]
+        if norm <= zero_row * max(1.0, abs(rq)):
+            if rq < -zero_const:
+                empty = True
+            elif abs(rq) <= zero_const and q < m:
+                vanish[nv] = q
+                nv += 1
+            continue
+        inv = 1.0 / norm
+        for j in range(n):
+            Rs[k, j] = R[q, j] * inv
+        rs[k] = rq * inv
+        out_ids[k] = ids[q]
+        k += 1
+    return Rs[:k], rs[:k], out_ids[:k], empty, vanish[:nv]
