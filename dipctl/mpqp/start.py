@@ -31,25 +31,39 @@ def _initial_active_set(nrm, counter, theta_s=None):
 
 
 def _qp_active_set(nrm, theta_s, counter):
-    """Solve min ½‖v‖² s.t. M v ≤ d + E θ̃ with daqp; active set from positive multipliers."""
+    """Solve min ½‖v‖² s.t. M v ≤ d + E θ̃ with daqp; active set from positive multipliers.
+
+    ``theta_s`` (nθ,). Returns the sorted list of active kept-row indices, or None where the QP
+    is infeasible. The walk asks this at every facet it steps over (~30,000 times on the
+    both-constraints problem): the constant arguments come from :func:`_qp_constants`."""
     m, nz = nrm.M.shape
     counter.qps += 1
     if m == 0:
         return []
+    eye, zeros, low, sense = _qp_constants(m, nz)
     b = nrm.d + nrm.E @ theta_s
-    _, _, flag, info = daqp.solve(
-        np.eye(nz),
-        np.zeros(nz),
-        nrm.M,
-        b,
-        np.full(m, -_INF),
-        np.zeros(m, dtype=np.int32),
-        primal_tol=1e-12,
-    )
+    _, _, flag, info = daqp.solve(eye, zeros, nrm.M, b, low, sense, primal_tol=1e-12)
     if flag != 1:
         return None
-    lam = np.asarray(info["lam"])
-    return [int(i) for i in np.flatnonzero(lam > 0)]
+    return np.flatnonzero(info["lam"] > 0).tolist()
+
+
+#: (m, nz) -> daqp's constant arguments of the least-distance QP (see _qp_constants).
+_QP_CONSTANTS = {}
+
+
+def _qp_constants(m, nz):
+    """The constant arguments of the least-distance QP with m rows and nz variables: H = I
+    (nz, nz), f = 0 (nz,), lower bounds -inf (m,) and sense flags 0 (m,) int32, made once
+    per size (daqp reads them only, as in :func:`dipctl.mpqp.lp._lp_bounds`): making them
+    on every call cost about half as much as the solve."""
+    got = _QP_CONSTANTS.get((m, nz))
+    if got is None:
+        if len(_QP_CONSTANTS) > 16:
+            _QP_CONSTANTS.clear()  # (a long-lived process building many problems)
+        got = (np.eye(nz), np.zeros(nz), np.full(m, -_INF), np.zeros(m, dtype=np.int32))
+        _QP_CONSTANTS[(m, nz)] = got
+    return got
 
 
 def _feasible_parameter(nrm, counter):
