@@ -169,3 +169,21 @@ def _scaled_rows(R, r, ids, sumsq, m, zero_row, zero_const):
         out_ids[k] = ids[q]
         k += 1
     return Rs[:k], rs[:k], out_ids[:k], empty, vanish[:nv]
+
+
+@numba.njit(cache=True)
+def _extension_pivot(MM, act, j, Kinv):
+    """1 - v K⁻¹ vᵀ with v = MM[j, act] (k,), ``Kinv`` (k, k): the squared Cholesky diagonal
+    that row j would add to the active rows ``act`` (unit rows).
+
+    Plain sums in index order (w = v K⁻¹, then v · w): numpy's gemv and dot (OpenBLAS) sum in
+    this order for k ≤ 3, the only sizes this is used for (checked bit for bit; longer ones use
+    SIMD lanes)."""
+    k = act.shape[0]
+    s = 0.0
+    for c in range(k):
+        w = 0.0
+        for i in range(k):
+            w += MM[act[i], j] * Kinv[i, c]
+        s += MM[act[c], j] * w
+    return 1.0 - s

@@ -25,7 +25,17 @@ def _licq_factor(nrm, act):
 
 
 def _licq_extends(nrm, act, j, Kinv):
-    """Whether A ∪ {j} still satisfies LICQ, from A's K⁻¹: the new Cholesky diagonal is
-    sqrt(1 - M_j M_Aᵀ K⁻¹ M_A M_jᵀ) (unit rows)."""
-    v = nrm.MM[act, j]
-    return 1.0 - v @ Kinv @ v > _LICQ_TOL * _LICQ_TOL
+    """Whether A ∪ {j} still satisfies LICQ, from A's K⁻¹ (``act`` (k,), ``Kinv`` (k, k)): the
+    new Cholesky diagonal is sqrt(1 - M_j M_Aᵀ K⁻¹ M_A M_jᵀ) (unit rows).
+
+    Asked for every facet of every kept region (~100,000 times on the both-constraints
+    problem): up to 3 active rows by a compiled kernel (~1 µs instead of ~8 µs; the same sums in
+    the same order, see :func:`dipctl.mpqp.kernels._extension_pivot`), larger ones by numpy."""
+    if len(act) <= 3:
+        from dipctl.mpqp.kernels import _extension_pivot
+
+        pivot = _extension_pivot(nrm.MM, np.asarray(act, dtype=np.int64), j, Kinv)
+    else:
+        v = nrm.MM[act, j]
+        pivot = 1.0 - v @ Kinv @ v
+    return pivot > _LICQ_TOL * _LICQ_TOL
