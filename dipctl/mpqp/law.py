@@ -49,17 +49,33 @@ def _affine_law(H, Fc, G, SW, rows):
             return zY
         return zY + P @ (r_stat - H @ zY)
 
-    z = kkt_solve(-Fc, bA)
+    negFc, Hl, negFl = _build_constants(H, Fc)
+    z = kkt_solve(negFc, bA)
     # Iterative refinement; residuals of the stationarity condition projected on the null
     # space (the multipliers absorb the range part) and of the active constraints.
-    Hl, Fl = H.astype(np.longdouble), Fc.astype(np.longdouble)
     Gl, bl = GA.astype(np.longdouble), bA.astype(np.longdouble)
     for _ in range(2):
         zl = z.astype(np.longdouble)
-        r_stat = (-Fl - Hl @ zl).astype(float)
+        r_stat = (negFl - Hl @ zl).astype(float)
         r_prim = (bl - Gl @ zl).astype(float) if k else np.zeros((0, Fc.shape[1]))
         dz = kkt_solve(r_stat, r_prim)
         z = z + dz
         if np.abs(dz).max() <= 1e-16 * np.abs(z).max():
             break  # converged to the last digit: a second step changes nothing
     return z[:, :-1], z[:, -1]
+
+
+#: The last build's (H, Fc, -Fc, H and -Fc in extended precision), see _build_constants.
+_CONSTANTS = [None]
+
+
+def _build_constants(H, Fc):
+    """(-Fc, H and -Fc in extended precision) for :func:`_affine_law`: the same for every
+    region of a build (the walk passes the same H and Fc objects), so made once per build
+    instead of once per region. Kept in one tuple with the objects they were made from (read
+    and replaced as one reference: a new problem's arrays are never mistaken for them)."""
+    got = _CONSTANTS[0]
+    if got is None or got[0] is not H or got[1] is not Fc:
+        got = (H, Fc, -Fc, H.astype(np.longdouble), -Fc.astype(np.longdouble))
+        _CONSTANTS[0] = got
+    return got[2:]
