@@ -48,11 +48,21 @@ def _possible_rows(nrm, counter, check=None):
     if _max_last(base, b, counter)[-1] < -_TOUCH:
         return None
     out = np.zeros(m, dtype=bool)
+    # One LP per row: the joint rows and row i's band as one more row. The joint rows are
+    # copied into the LP's arrays once; only the last row changes (daqp reads its arguments
+    # only): stacking them anew per row cost ~20 µs a row.
+    k = len(b)
+    A_lp = np.empty((k + 1, base.shape[1]))
+    A_lp[:k] = base
+    b_lp = np.empty(k + 1)
+    b_lp[:k] = b
     for i in range(m):
         if check is not None:
             check()
-        band = np.hstack([-A[i : i + 1], rown[i : i + 1, None]])
-        rho = _max_last(np.vstack([base, band]), np.concatenate([b, [-b[i]]]), counter)[-1]
+        A_lp[k, :-1] = -A[i]
+        A_lp[k, -1] = rown[i]
+        b_lp[k] = -b[i]
+        rho = _max_last(A_lp, b_lp, counter)[-1]
         out[i] = rho >= -_TOUCH  # relaxed: never drops a row that can be active
     return out
 
