@@ -97,6 +97,8 @@ One per stage (``dipctl/mpqp/``); the numbers are the steps above.
 - ``start.py``: 3, the optimal active set at a parameter (a QP), and the first one.
 - ``licq.py``: LICQ of an active set (the factor of M_A M_Aᵀ).
 - ``critical_region.py``: an active set's region rows and the lexicographic rule.
+- ``kernels.py``: the compiled (numba) per-candidate arithmetic of ``licq.py`` and
+  ``critical_region.py``, bit for bit the numpy formulation's.
 - ``candidate.py``: 4, one candidate decided (kept, thin, empty, ...) and its neighbours.
 - ``walk.py``: 4, the adjacency walk and the tasks the workers run (``_TASK``).
 - ``pool.py``: the forked worker processes.

@@ -1,9 +1,13 @@
 """Compiled (numba) kernels for the per-candidate work of the walk: LICQ of an active set with
-the inverse of M_A M_Aᵀ, and its critical region's rows, in one call.
+the inverse of M_A M_Aᵀ (:func:`_licq_inverse`), its critical region's rows
+(:func:`_region_values`, then :func:`_scaled_rows`) and the LICQ test of one more row
+(:func:`_extension_pivot`).
 
-Why: formed with numpy, a candidate's rows cost ~175 µs on the 304-row both-constraints
-problem, almost all of it the overhead of ~25 numpy calls on small arrays; here one call does
-the same arithmetic.
+Why: formed with numpy, a candidate's rows cost ~100-175 µs on the 304-row both-constraints
+problem, almost all of it the overhead of ~25 numpy calls on small arrays (~27 µs here); the
+LICQ factor in Python floats cost ~3 µs for 2 rows but ~100 µs for 5 (~1.5 µs here). The
+first call in a process loads them from numba's cache (``cache=True``; compiled once per
+machine): numba's import and that load take ~0.5 s once.
 
 **The same bits as the numpy formulation** (:func:`dipctl.mpqp.critical_region._rows_numpy`,
 and the loops of :func:`dipctl.mpqp.licq._licq_factor`), so that the partitions do not change:
@@ -16,7 +20,9 @@ and the loops of :func:`dipctl.mpqp.licq._licq_factor`), so that the partitions 
   order, the first term a plain product (checked bit for bit on this machine's OpenBLAS 0.3.31,
   Haswell kernels). :func:`_fma` is that fused step (the only function with LLVM's ``contract``
   flag: a * b + c rounded once where the CPU has FMA; elsewhere BLAS does not fuse either).
-  With another BLAS the rows agree to rounding, not necessarily to the bit.
+  With another BLAS the rows agree to rounding, not necessarily to the bit. From 8 inner terms
+  on, OpenBLAS switches kernels for some row counts, so larger active sets keep the numpy path
+  (``critical_region._KERNEL_MAX_ACTIVE``).
 - The rows' squared norms are left to numpy's ``einsum``, as before (its summation order is
   its own: SIMD lanes), between the two kernels.
 """
