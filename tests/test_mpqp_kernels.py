@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from dipctl.mpqp import critical_region, kernels
 from dipctl.mpqp.critical_region import _KERNEL_MAX_ACTIVE, _region_rows, _rows_numpy
 from dipctl.mpqp.licq import _licq_extends, _licq_factor
 from dipctl.mpqp.normalise import _normalise
@@ -67,7 +68,10 @@ def _licq_loops(MM, act):
 
 @pytest.mark.parametrize("seed, nz, nth, m", [(1, 3, 2, 12), (2, 5, 4, 20), (3, 8, 5, 30),
                                               (4, 10, 3, 25)])
-def test_region_rows_and_licq_match_the_references(seed, nz, nth, m):
+def test_region_rows_and_licq_match_the_references(seed, nz, nth, m, monkeypatch):
+    # The kernels as once a process has formed _NUMPY_FIRST candidates (before, numpy and
+    # Python floats form them: compared below too).
+    monkeypatch.setitem(critical_region._STARTED, "kernels", kernels)
     nrm = _problem(seed, nz, nth, m)
     mk = nrm.M.shape[0]
     assert len(nrm.t) == 1  # the parameter-only row is apart
@@ -82,11 +86,15 @@ def test_region_rows_and_licq_match_the_references(seed, nz, nth, m):
         if act:
             K = _licq_factor(nrm, act)
             K_ref = _licq_loops(nrm.MM, act)
-            assert (K is None) == (K_ref is None), act
+            with monkeypatch.context() as mp:
+                mp.setitem(critical_region._STARTED, "kernels", None)
+                K_py = _licq_factor(nrm, act)  # the Python floats' path
+            assert (K is None) == (K_ref is None) == (K_py is None), act
             if K is None:
                 seen["licq"] += 1
                 continue
             assert np.array_equal(K, K_ref), act  # the same loops: the same bits
+            assert np.array_equal(K_py, K_ref), act
             np.testing.assert_allclose(K, np.linalg.inv(nrm.MM[np.ix_(act, act)]),
                                        rtol=1e-6, atol=1e-9)
         else:
@@ -111,7 +119,9 @@ def test_region_rows_and_licq_match_the_references(seed, nz, nth, m):
     assert all(seen.values()), seen
 
 
-def test_licq_extends_matches_its_formula():
+@pytest.mark.parametrize("started", [False, True])
+def test_licq_extends_matches_its_formula(started, monkeypatch):
+    monkeypatch.setitem(critical_region._STARTED, "kernels", kernels if started else None)
     nrm = _problem(5, 6, 3, 24)
     mk = nrm.M.shape[0]
     rng = np.random.default_rng(7)
@@ -130,3 +140,14 @@ def test_licq_extends_matches_its_formula():
     assert not _licq_extends(nrm, [3, 7], 3, K)
     assert not _licq_extends(nrm, [3, 7], 2, K)
     assert _KERNEL_MAX_ACTIVE >= 3
+
+
+def test_the_kernels_start_after_numpy_first_candidates(monkeypatch):
+    monkeypatch.setattr(critical_region, "_STARTED", {"kernels": None, "formed": 0})
+    monkeypatch.setattr(critical_region, "_NUMPY_FIRST", 3)
+    nrm = _problem(1, 3, 2, 12)
+    for _ in range(3):
+        _region_rows(nrm, [], None)
+        assert critical_region._STARTED["kernels"] is None
+    _region_rows(nrm, [], None)
+    assert critical_region._STARTED["kernels"] is kernels

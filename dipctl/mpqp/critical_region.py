@@ -12,6 +12,29 @@ from dipctl.mpqp.tolerances import _ZERO_CONST, _ZERO_ROW
 #: kernels' products are OpenBLAS's (a fused multiply-add chain, checked bit for bit); from 8
 #: inner terms on, its dgemm switches kernels on some row counts and the bits would differ.
 _KERNEL_MAX_ACTIVE = 7
+#: Candidates a process forms with numpy (and Python floats for LICQ) before it starts the
+#: compiled kernels. Starting them (numba's import and the kernels' load from its cache) costs
+#: ~0.5-1 s once per process, about what numpy's overhead costs on this many candidates
+#: (~100-200 µs each): so no build pays more than about twice the better of the two choices,
+#: the small problems (the study's 23 candidates, Nu = 5's 81, the 20-step cart bound's ~2,900)
+#: never pay the start-up, and the large ones (10⁴-10⁵ candidates) recover it many times. The
+#: result does not depend on it (the same bits either way).
+_NUMPY_FIRST = 5000
+#: The kernels module once started, and the candidates formed before (see _kernels).
+_STARTED = {"kernels": None, "formed": 0}
+
+
+def _kernels(count=True):
+    """:mod:`dipctl.mpqp.kernels` once this process has formed more than ``_NUMPY_FIRST``
+    candidates' rows (each call with ``count`` counts one), else None."""
+    kernels = _STARTED["kernels"]
+    if kernels is None and count:
+        _STARTED["formed"] += 1
+        if _STARTED["formed"] > _NUMPY_FIRST:
+            from dipctl.mpqp import kernels
+
+            _STARTED["kernels"] = kernels
+    return kernels
 
 
 def _region_rows(nrm, act, Kinv, with_ids=False):
@@ -34,21 +57,22 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
     (na,) kept-row indices, ``Kinv`` (na, na) = (M_A M_Aᵀ)⁻¹ (ignored for na = 0), R (k, nθ),
     r (k,), ids (k,) int64.
 
-    The compiled kernels (:mod:`dipctl.mpqp.kernels`) form the rows in two calls (one numpy
-    call between them, for the norms) instead of ~25 numpy calls: the same arithmetic, the same
-    bits as :func:`_rows_numpy`, the plain numpy reference, which forms larger active sets.
+    Once started (:func:`_kernels`), the compiled kernels (:mod:`dipctl.mpqp.kernels`) form the
+    rows in two calls (one numpy call between them, for the norms) instead of ~25 numpy calls:
+    the same arithmetic, the same bits as :func:`_rows_numpy`, the plain numpy formulation,
+    which forms the rest (before the kernels start, and larger active sets).
     """
     na = len(act)
-    if na > _KERNEL_MAX_ACTIVE:
+    kernels = _kernels()
+    if kernels is None or na > _KERNEL_MAX_ACTIVE:
         R, r, status, ids = _rows_numpy(nrm, act, Kinv)
         return (R, r, status, ids) if with_ids else (R, r, status)
-    from dipctl.mpqp.kernels import _region_values, _scaled_rows
-
     m = nrm.M.shape[0]
     a = np.asarray(act, dtype=np.int64)
-    R0, r0, ids0 = _region_values(nrm.ED, nrm.MM, nrm.TD, a, Kinv if na else _NO_KINV)
+    R0, r0, ids0 = kernels._region_values(nrm.ED, nrm.MM, nrm.TD, a, Kinv if na else _NO_KINV)
     sumsq = np.einsum("ij,ij->i", R0, R0)
-    R, r, ids, empty, vanish = _scaled_rows(R0, r0, ids0, sumsq, m, _ZERO_ROW, _ZERO_CONST)
+    R, r, ids, empty, vanish = kernels._scaled_rows(R0, r0, ids0, sumsq, m, _ZERO_ROW,
+                                                    _ZERO_CONST)
     if empty:
         return (None, None, "empty", None) if with_ids else (None, None, "empty")
     status = "ok"
