@@ -7,6 +7,35 @@ import numpy as np
 
 from dipctl.mpqp.tolerances import _ZERO_CONST, _ZERO_ROW
 
+#: Active sets of at most this many rows have their rows formed by the compiled kernels
+#: (:mod:`dipctl.mpqp.kernels`); larger ones by numpy (:func:`_rows_numpy`). Up to 7 the
+#: kernels' products are OpenBLAS's (a fused multiply-add chain, checked bit for bit); from 8
+#: inner terms on, its dgemm switches kernels on some row counts and the bits would differ.
+_KERNEL_MAX_ACTIVE = 7
+#: Candidates a process forms with numpy (and Python floats for LICQ) before it starts the
+#: compiled kernels. Starting them (numba's import and the kernels' load from its cache) costs
+#: ~0.5-1 s once per process, about what numpy's overhead costs on this many candidates
+#: (~100-200 µs each): so no build pays more than about twice the better of the two choices,
+#: the small problems (the study's 23 candidates, Nu = 5's 81, the 20-step cart bound's ~2,900)
+#: never pay the start-up, and the large ones (10⁴-10⁵ candidates) recover it many times. The
+#: result does not depend on it (the same bits either way).
+_NUMPY_FIRST = 5000
+#: The kernels module once started, and the candidates formed before (see _kernels).
+_STARTED = {"kernels": None, "formed": 0}
+
+
+def _kernels(count=True):
+    """:mod:`dipctl.mpqp.kernels` once this process has formed more than ``_NUMPY_FIRST``
+    candidates' rows (each call with ``count`` counts one), else None."""
+    kernels = _STARTED["kernels"]
+    if kernels is None and count:
+        _STARTED["formed"] += 1
+        if _STARTED["formed"] > _NUMPY_FIRST:
+            from dipctl.mpqp import kernels
+
+            _STARTED["kernels"] = kernels
+    return kernels
+
 
 def _region_rows(nrm, act, Kinv, with_ids=False):
     """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
@@ -24,8 +53,42 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
 
     Returns (R, r, status) with status "ok", "empty" or "lex" (non-empty only for ε = 0:
     explored, never kept); with ``with_ids`` also the origin of every row: i for λ_i
-    (i in A), m + j for the slack of constraint j, -1 for parameter-only rows.
+    (i in A), m + j for the slack of constraint j, -1 for parameter-only rows. Shapes: ``act``
+    (na,) kept-row indices, ``Kinv`` (na, na) = (M_A M_Aᵀ)⁻¹ (ignored for na = 0), R (k, nθ),
+    r (k,), ids (k,) int64.
+
+    Once started (:func:`_kernels`), the compiled kernels (:mod:`dipctl.mpqp.kernels`) form the
+    rows in two calls (one numpy call between them, for the norms) instead of ~25 numpy calls:
+    the same arithmetic, the same bits as :func:`_rows_numpy`, the plain numpy formulation,
+    which forms the rest (before the kernels start, and larger active sets).
     """
+    na = len(act)
+    kernels = _kernels()
+    if kernels is None or na > _KERNEL_MAX_ACTIVE:
+        R, r, status, ids = _rows_numpy(nrm, act, Kinv)
+        return (R, r, status, ids) if with_ids else (R, r, status)
+    m = nrm.M.shape[0]
+    a = np.asarray(act, dtype=np.int64)
+    R0, r0, ids0 = kernels._region_values(nrm.ED, nrm.MM, nrm.TD, a, Kinv if na else _NO_KINV)
+    sumsq = np.einsum("ij,ij->i", R0, R0)
+    R, r, ids, empty, vanish = kernels._scaled_rows(R0, r0, ids0, sumsq, m, _ZERO_ROW,
+                                                    _ZERO_CONST)
+    if empty:
+        return (None, None, "empty", None) if with_ids else (None, None, "empty")
+    status = "ok"
+    for pos in vanish:  # (rare: a degenerate active set)
+        if not _lex_positive(a, Kinv, nrm.MM, int(pos), int(ids0[pos]) - m):
+            status = "lex"
+            break
+    return (R, r, status, ids) if with_ids else (R, r, status)
+
+
+_NO_KINV = np.zeros((0, 0))
+
+
+def _rows_numpy(nrm, act, Kinv):
+    """:func:`_region_rows` with numpy (the reference the kernels are tested against, and the
+    path of active sets of more than ``_KERNEL_MAX_ACTIVE`` rows): (R, r, status, ids)."""
     m = nrm.M.shape[0]
     na = len(act)
     n1 = nrm.E.shape[1] + 1
@@ -54,35 +117,34 @@ def _region_rows(nrm, act, Kinv, with_ids=False):
     any_const = const.any()
     if any_const:
         if np.any(r[const] < -_ZERO_CONST):
-            return (None, None, "empty", None) if with_ids else (None, None, "empty")
+            return None, None, "empty", None
         for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
             if pos >= m:
                 continue  # parameter-only rows never vanish (zero ones were removed)
-            if not _lex_positive(act, inact, Kinv, MA[inact], pos):
+            if not _lex_positive(act, Kinv, nrm.MM, pos, inact[pos - na] if pos >= na else -1):
                 status = "lex"
                 break
         keep = ~const
         R, r, norms = R[keep], r[keep], norms[keep]
     inv = 1.0 / norms
-    if with_ids:
-        ids = np.concatenate(
-            [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
-        )
-        return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
-    return R * inv[:, None], r * inv, status
+    ids = np.concatenate(
+        [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
+    )
+    return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
 
 
-def _lex_positive(act, inact, Kinv, MIA, pos):
-    """Sign of the perturbation term of a vanishing row (see :func:`_region_rows`)."""
+def _lex_positive(act, Kinv, MM, pos, j):
+    """Sign of the perturbation term of the vanishing row at position ``pos`` of the rows of
+    :func:`_region_rows` (before constant rows are dropped): λ_pos for pos < len(act), else
+    the slack of constraint ``j``. ``act`` (na,) int64, ``Kinv`` (na, na), ``MM`` (m, m)."""
     na = len(act)
     if pos < na:
         # λ_i = -[K⁻¹]_i (d_A + δ_A + ...): coefficients on δ at the active indices.
         coef = -Kinv[pos]
         idx = np.asarray(act)
     else:
-        j = inact[pos - na]
-        # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MIA_j K⁻¹.
-        pj = MIA[pos - na] @ Kinv if na else np.zeros(0)
+        # slack_j = (d_j + δ_j) - P_j (d_A + δ_A): P_j = MM[j, A] K⁻¹.
+        pj = MM[j, act] @ Kinv if na else np.zeros(0)
         coef = np.concatenate([[1.0], -pj])
         idx = np.concatenate([[j], np.asarray(act, dtype=np.int64)])
     order = np.argsort(idx)

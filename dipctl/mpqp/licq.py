@@ -7,15 +7,26 @@ import math
 
 import numpy as np
 
+from dipctl.mpqp.critical_region import _kernels
 from dipctl.mpqp.tolerances import _LICQ_TOL
 
 
 def _licq_factor(nrm, act):
-    """(M_A M_Aᵀ)⁻¹, or None when LICQ fails (a Cholesky diagonal below ``_LICQ_TOL``).
+    """(M_A M_Aᵀ)⁻¹, shape (k, k) for the k = len(act) ≥ 1 rows ``act``, or None when LICQ fails
+    (a Cholesky diagonal below ``_LICQ_TOL``).
 
     Active sets have at most nz (a handful of) rows, so the Cholesky factor and its inverse
-    are computed with plain floats: numpy's per-call overhead would cost ~100 µs here.
+    are plain loops: in a compiled kernel once the process runs them
+    (:func:`dipctl.mpqp.kernels._licq_inverse`, ~1.5 µs; see
+    :func:`dipctl.mpqp.critical_region._kernels`), else with plain floats (numpy's per-call
+    overhead would cost ~100 µs here; Python floats cost ~3 µs for 2 rows, ~100 µs for 5). The
+    same loops in the same order: the same bits (tested).
     """
+    kernels = _kernels(count=False)
+    if kernels is not None:
+        ok, Kinv = kernels._licq_inverse(nrm.MM, np.asarray(act, dtype=np.int64),
+                                         _LICQ_TOL * _LICQ_TOL)
+        return Kinv if ok else None
     k = len(act)
     MM = nrm.MM
     if k <= 3:
@@ -43,6 +54,7 @@ def _licq_factor(nrm, act):
         [[sum(Linv[t][i] * Linv[t][j] for t in range(max(i, j), k)) for j in range(k)]
          for i in range(k)]
     )
+
 
 
 def _licq_small(MM, act):
@@ -86,7 +98,17 @@ def _licq_small(MM, act):
 
 
 def _licq_extends(nrm, act, j, Kinv):
-    """Whether A ∪ {j} still satisfies LICQ, from A's K⁻¹: the new Cholesky diagonal is
-    sqrt(1 - M_j M_Aᵀ K⁻¹ M_A M_jᵀ) (unit rows)."""
-    v = nrm.MM[act, j]
-    return 1.0 - v @ Kinv @ v > _LICQ_TOL * _LICQ_TOL
+    """Whether A ∪ {j} still satisfies LICQ, from A's K⁻¹ (``act`` (k,), ``Kinv`` (k, k)): the
+    new Cholesky diagonal is sqrt(1 - M_j M_Aᵀ K⁻¹ M_A M_jᵀ) (unit rows).
+
+    Asked for every facet of every kept region (~100,000 times on the both-constraints
+    problem): up to 3 active rows by a compiled kernel once the process runs them (~1 µs
+    instead of ~8 µs; the same sums in the same order, see
+    :func:`dipctl.mpqp.kernels._extension_pivot`), else by numpy."""
+    kernels = _kernels(count=False)
+    if kernels is not None and len(act) <= 3:
+        pivot = kernels._extension_pivot(nrm.MM, np.asarray(act, dtype=np.int64), j, Kinv)
+    else:
+        v = nrm.MM[act, j]
+        pivot = 1.0 - v @ Kinv @ v
+    return pivot > _LICQ_TOL * _LICQ_TOL
