@@ -182,3 +182,26 @@ def test_a_border_row_that_cuts_feasible_parameters_is_not_used():
         _TASK.clear()
     np.testing.assert_allclose(b, [-0.5])
     assert B.shape == (1, 2)
+
+
+def test_near_held_finds_only_regions_that_hold_the_point():
+    # Two regions of the box [-1, 1]²: x ≤ 0 and x ≥ 0.1 (a gap between them). A point is
+    # given the region of one of its nearest reference points only if that region holds it.
+    from types import SimpleNamespace
+
+    from dipctl.mpqp.refine import _held, _near_held
+
+    R = [np.array([[1.0, 0.0]]), np.array([[-1.0, 0.0]])]
+    r = [np.array([0.0]), np.array([-0.1])]
+    fin = SimpleNamespace(R=R, r=r)
+    ref_x = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    ref_k = np.array([0, 1])
+    th = np.random.default_rng(3).uniform(-1.0, 1.0, size=(2000, 2))
+    got = _near_held(fin, th, ref_x, ref_k, 0.0, k=1)
+    bb = np.array([[[-1.0, -1.0], [0.0, 1.0]], [[0.1, -1.0], [1.0, 1.0]]])
+    want = np.array([_held(fin, bb, None, x, 0.0) for x in th])
+    np.testing.assert_array_equal(got, want)  # (the gap 0 < x < 0.1 gets -1: a QP decides)
+    assert (got == -1).any() and (got == 0).any() and (got == 1).any()
+    # A reference point whose region does not hold the sample never lends it that region.
+    wrong = _near_held(fin, th, ref_x, np.array([1, 0]), 0.0, k=1)
+    assert np.all(wrong == -1)

@@ -77,30 +77,45 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     stopped = None
     seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
     B, b = _outer(state.get("boundary", ()), counter, n)
+    # Reference points with the region that holds them, for _near_held: every region's
+    # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
+    ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
+    ref_k = np.arange(len(ref_x), dtype=np.int64)
+    qp_samples = 0
     while stopped is None:
         th = rng.uniform(-1.0, 1.0, size=(_BATCH, n))
         drawn += _BATCH
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]  # parameter-only rows fail: infeasible
         th = th[np.all(th @ B.T <= b + _OUTER_EPS, axis=1)]  # beyond the border: infeasible
+        # Most samples lie in the region of a sample seen before nearby: tested first (no QP).
+        where = _near_held(fin, th, ref_x, ref_k, LOCATE_EPS)
+        ask = th[where < 0]
+        qp_samples += len(ask)
         masks = []
-        for mask, lps, qps in pool.map(_step_active_set, th):
+        for mask, lps, qps in pool.map(_step_active_set, ask):
             counter.lps += lps
             counter.qps += qps
             masks.append(mask)
-        feasible = misses = 0
+        feasible, misses = int(np.sum(where >= 0)), 0
         missed = {}  # mask -> the first sample it was the active set of
+        new_x, new_k = [], []
         bb = np.asarray(fin.bbox).reshape(-1, 2, n)
-        for x, mask in zip(th, masks, strict=True):
+        for x, mask in zip(ask, masks, strict=True):
             if mask is None:
                 continue
             feasible += 1
-            if not _held(fin, bb, region_of.get(mask), x, LOCATE_EPS):
+            k = _held(fin, bb, region_of.get(mask), x, LOCATE_EPS)
+            if k < 0:
                 misses += 1
                 missed.setdefault(mask, x)
+            else:
+                new_x.append(x)
+                new_k.append(k)
         batch_added = 0
         todo = [(mk, x) for mk, x in missed.items() if visited.get(mk) != _KEPT]
-        for mask, _status, region, lps, qps in pool.map(seeded, todo):
+        for (mask, _status, region, lps, qps), (_mk, x) in zip(pool.map(seeded, todo), todo,
+                                                                strict=True):
             counter.lps += lps
             counter.qps += qps
             state["candidates"] += 1
@@ -111,6 +126,11 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
             region_of[mask] = len(fin.acts) - 1
             visited[mask] = _KEPT
             batch_added += 1
+            new_x += [x, cc]
+            new_k += [len(fin.acts) - 1] * 2
+        if new_x:
+            ref_x = np.concatenate([ref_x, new_x])[-_REF_MAX:]
+            ref_k = np.concatenate([ref_k, new_k])[-_REF_MAX:]
         added += batch_added
         history.append((feasible, misses, batch_added))
         win_f = win_m = win_a = 0
@@ -138,11 +158,15 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         "coverage_met": stopped == "met",
         "refine_added": int(added),
         "refine_samples": int(drawn),
+        "refine_qp_samples": int(qp_samples),
         "refine_stopped": stopped,
         "refine_trace": trace,
     }
 
 
+#: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
+_REF_MAX = 100_000
+_NEAREST = 4
 #: A parameter beyond a border facet by more than this (scaled units) is infeasible with no QP;
 #: those closer get their QP (the facet rows are exact to rounding, ~1e-12).
 _OUTER_EPS = 1e-7
@@ -198,11 +222,39 @@ def _met(history, target):
 
 
 def _held(fin, bb, k, x, eps):
-    """Whether region ``k`` of ``fin`` holds the scaled parameter ``x``, or failing that (or for
-    ``k`` None) any region whose bounding box (``bb``, shape (regions, 2, n)) holds it."""
+    """The region of ``fin`` that holds the scaled parameter ``x``: region ``k`` if it does,
+    else any region whose bounding box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
     if k is not None and np.all(fin.R[k] @ x <= fin.r[k] + eps):
-        return True
+        return k
     for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
         if j != k and np.all(fin.R[j] @ x <= fin.r[j] + eps):
-            return True
-    return False
+            return int(j)
+    return -1
+
+
+def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST):
+    """For each scaled parameter of ``th`` (q, n), the region of ``fin`` that holds it among
+    the regions of its ``k`` nearest reference points (``ref_x`` (p, n), held by regions
+    ``ref_k`` (p,)), or -1: a strict test of that region's rows, the same as :func:`_held`'s,
+    so a parameter found here is covered (and feasible) with no QP. The regions are large
+    against the samples' spacing, so on both-constraints-case1 this settles about 95 % of the
+    samples inside the outer bound (scipy's k-d tree; rebuilt each batch)."""
+    from scipy.spatial import cKDTree
+
+    out = np.full(len(th), -1, dtype=np.int64)
+    if not len(ref_x) or not len(th):
+        return out
+    k = min(k, len(ref_x))
+    _, nn = cKDTree(ref_x).query(th, k=k)
+    nn = np.asarray(nn).reshape(len(th), k)
+    for j in range(k):
+        todo = np.flatnonzero(out < 0)
+        if not len(todo):
+            break
+        cand = ref_k[nn[todo, j]]
+        order = np.argsort(cand, kind="stable")
+        regs, starts = np.unique(cand[order], return_index=True)
+        for reg, at in zip(regs, np.split(todo[order], starts[1:]), strict=True):
+            inside = np.all(th[at] @ fin.R[reg].T <= fin.r[reg] + eps, axis=1)
+            out[at[inside]] = reg
+    return out
