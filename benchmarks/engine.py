@@ -129,6 +129,8 @@ def _child(root, scenario, kwargs, check):
         "check_failed": ck.get("check_failed"),
         "estimate": part.stats.get("coverage_estimate"),
         "trace": part.stats.get("refine_trace", []),
+        "refine": {k: part.stats[k] for k in ("refine_added", "refine_samples",
+                                              "refine_qp_samples", "qps") if k in part.stats},
     }), flush=True)
 
 

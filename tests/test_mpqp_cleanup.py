@@ -40,14 +40,20 @@ def _lp_max(R, r, i, n):
     return -res.fun
 
 
-@pytest.mark.parametrize("minrep", ["daqp", "all redundant", "random"])
+@pytest.mark.parametrize("minrep", ["daqp", "all redundant", "random", "few rows: LPs only"])
 @pytest.mark.parametrize("seed", range(4))
 def test_facets_kept_redundant_rows_dropped(seed, minrep, monkeypatch):
     # daqp.minrep only saves LPs: whatever it answers (here also a minrep that calls every row
     # redundant, or answers at random), the LPs behind it keep every facet.
     import daqp
 
-    if minrep != "daqp":
+    import dipctl.mpqp.cleanup as cleanup
+
+    if minrep.startswith("few"):
+        monkeypatch.setattr(cleanup, "_FEW_UNDECIDED", 10 ** 6)  # one LP for every row
+    else:
+        monkeypatch.setattr(cleanup, "_FEW_UNDECIDED", 0)  # minrep first
+    if minrep not in ("daqp", "few rows: LPs only"):
         rng = np.random.default_rng(seed)
         monkeypatch.setattr(daqp, "minrep", lambda A, b: (
             np.ones(len(b), dtype=np.intc) if minrep == "all redundant"
@@ -63,7 +69,7 @@ def test_facets_kept_redundant_rows_dropped(seed, minrep, monkeypatch):
     facets = set(np.flatnonzero(depth > 1e-7).tolist())
     assert facets <= kept  # no facet dropped
     assert all(depth[i] <= 1e-6 for i in set(range(len(r))) - kept)  # dropped: redundant
-    if minrep == "daqp":
+    if minrep in ("daqp", "few rows: LPs only"):
         # (a slightly redundant row may stay; a wrong minrep only costs redundant rows kept)
         assert len(kept - facets) <= 2
     assert len(facets) < len(r) - 10  # the polytope has redundant rows to drop

@@ -15,6 +15,8 @@ _RAYS_PER_DIM = 16
 #: The box's rows [I; -I], and constant vectors, by dimension (no per-region allocation).
 _BOX_ROWS = {n: np.vstack([np.eye(n), -np.eye(n)]) for n in range(1, 64)}
 _ONES = {m: np.ones(m) for m in range(2, 128, 2)}
+#: Up to this many undecided rows a region's clean-up gives each one LP (see _minimal_rows).
+_FEW_UNDECIDED = 16
 #: Pairs of rows tried by _pair_redundant: those with a cosine above this.
 _PAIR_COS = 0.8
 _MINUS_ONES = {m: np.full(m, -1, dtype=np.int64) for m in range(2, 128, 2)}
@@ -90,6 +92,10 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     sp = speed[hit_rays, rows_hit][:, None]
     ex_pt[rows_hit] = cc + tmin[hit_rays][:, None] * rays[hit_rays]
     ex_dir[rows_hit] = rays[hit_rays] / sp
+    # A reach known now holds for the kept rows too (they are a subset of these): the ray's
+    # first hit, and (few rows, below) a segment to an LP maximiser over the rows alive then.
+    ex_reach = np.zeros(k)
+    ex_reach[rows_hit] = (tnext[hit_rays] - tmin[hit_rays]) * sp[:, 0]
     # The bounding box first (it does not depend on which rows are redundant): a row that
     # holds on the whole bounding box is redundant with no LP of its own.
     bbox = _bbox(Rn, rn, n, counter, face_hit)
@@ -101,7 +107,20 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     # LP of their own (a redundant row it keeps by its loose tolerances is harmless). A row it
     # calls redundant may be a shallow facet, so each of those is proved redundant, or kept:
     undecided = ~facet & alive
-    if undecided.any():
+    if 0 < undecided.sum() <= _FEW_UNDECIDED:
+        # A few rows (small problems): one LP each over the other remaining rows; a dropped
+        # row leaves the later tests too. minrep and the pair test would cost more than this.
+        for i in np.flatnonzero(undecided):
+            alive[i] = False
+            x, ok = _lp_min(Rn[alive], rn[alive], -Rn[i], n, counter)
+            if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
+                alive[i] = True
+                rise = Rn[i] @ (x - cc)
+                if ok and rise > slack[i] > 0:
+                    ex_dir[i] = (x - cc) / rise
+                    ex_pt[i] = cc + slack[i] * ex_dir[i]
+                    ex_reach[i] = rise - slack[i]
+    elif undecided.any():
         sub = np.flatnonzero(alive)
         red = daqp.minrep(np.ascontiguousarray(Rn[sub]), rn[sub])
         undecided[sub[red == 0]] = False
@@ -121,13 +140,14 @@ def _minimal_rows(R, r, n, counter, rays, ball):
             if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
                 alive[i] = True
                 rise = Rn[i] @ (x - cc)
-                if ok and rise > slack[i] > 0:
+                if ok and rise > slack[i] > 0:  # (its reach is checked at the end)
                     ex_dir[i] = (x - cc) / rise
                     ex_pt[i] = cc + slack[i] * ex_dir[i]
     alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
-    exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], cc, slack[alive])
+    exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
+                           slack[alive])
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
@@ -156,15 +176,14 @@ def _pair_redundant(A, a, B, b, bb_c, bb_h):
     return out
 
 
-def _checked_exits(R, r, pt, dr, cc, slack):
-    """The kept rows' exits (point, direction, reach), each checked against the kept rows
-    ``R θ̃ ≤ r`` (k, n): the point must lie on its own row's plane and inside the others (to
-    1e-9), else the centre's projection along the normal is tried; the reach is recomputed,
-    how far along the direction (in distance to the facet) the step stays inside the others,
-    0 where neither point passes. The candidates (rays, the LPs' maximisers over a superset of
-    the rows, the normal) need not satisfy the rows found later, so every one is checked."""
+def _checked_exits(R, r, pt, dr, reach, cc, slack):
+    """The kept rows' exits (point, direction, reach), those without a known ``reach`` (0)
+    checked against the kept rows ``R θ̃ ≤ r`` (k, n): the point must lie on its own row's plane
+    and inside the others (to 1e-9), else the centre's projection along the normal is tried;
+    the reach is then computed, how far along the direction (in distance to the facet) the step
+    stays inside the others, 0 where neither point passes. (The LPs' maximisers over a superset
+    of the rows need not satisfy the rows kept, so their exits are checked too.)"""
     k = len(r)
-    reach = np.zeros(k)
     fallback = np.zeros(k, dtype=bool)
     for attempt in range(2):
         if attempt:
@@ -172,7 +191,7 @@ def _checked_exits(R, r, pt, dr, cc, slack):
             pt[rows] = cc + slack[rows, None] * R[rows]
             dr[rows] = R[rows]
         else:
-            rows = np.arange(k)
+            rows = np.flatnonzero(reach <= 0.0)
         if not len(rows):
             break
         own = np.zeros((len(rows), k), dtype=bool)
