@@ -146,8 +146,9 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
+    # (the box's own rows have no neighbour to step to: their exits are never used)
     exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
-                           slack[alive])
+                           slack[alive], src[alive] >= 0)
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
@@ -176,13 +177,14 @@ def _pair_redundant(A, a, B, b, bb_c, bb_h):
     return out
 
 
-def _checked_exits(R, r, pt, dr, reach, cc, slack):
-    """The kept rows' exits (point, direction, reach), those without a known ``reach`` (0)
-    checked against the kept rows ``R θ̃ ≤ r`` (k, n): the point must lie on its own row's plane
-    and inside the others (to 1e-9), else the centre's projection along the normal is tried;
-    the reach is then computed, how far along the direction (in distance to the facet) the step
-    stays inside the others, 0 where neither point passes. (The LPs' maximisers over a superset
-    of the rows need not satisfy the rows kept, so their exits are checked too.)"""
+def _checked_exits(R, r, pt, dr, reach, cc, slack, which):
+    """The kept rows' exits (point, direction, reach), those of ``which`` (k,) bool without a
+    known ``reach`` (0) checked against the kept rows ``R θ̃ ≤ r`` (k, n): the point must lie
+    on its own row's plane and inside the others (to 1e-9), else the centre's projection along
+    the normal is tried; the reach is then computed, how far along the direction (in distance
+    to the facet) the step stays inside the others, 0 where neither point passes. (The LPs'
+    maximisers over a superset of the rows need not satisfy the rows kept, so their exits are
+    checked too.)"""
     k = len(r)
     fallback = np.zeros(k, dtype=bool)
     for attempt in range(2):
@@ -191,7 +193,7 @@ def _checked_exits(R, r, pt, dr, reach, cc, slack):
             pt[rows] = cc + slack[rows, None] * R[rows]
             dr[rows] = R[rows]
         else:
-            rows = np.flatnonzero(reach <= 0.0)
+            rows = np.flatnonzero(which & (reach <= 0.0))
         if not len(rows):
             break
         own = np.zeros((len(rows), k), dtype=bool)
