@@ -44,8 +44,8 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     Each batch of ``_BATCH`` uniform parameters of the scaled box (seeded by ``seed``; a stream
     of its own, independent of the repair samples and of :func:`~dipctl.mpqp.check.check_partition`)
     gets one QP per parameter (in ``pool``'s workers) unless it lies beyond the walk's border
-    facets (:func:`_outer`; ~70 % of the box on both-constraints-case1, so ~3x fewer QPs):
-    infeasible ones do not count; a feasible
+    facets (:func:`_outer`; ~73 % of the box on both-constraints-case1) or in the region of a
+    nearby reference point (:func:`_near_held`): infeasible ones do not count; a feasible
     one is covered when the region of its optimal active set (or, failing that, any region)
     holds it. The batch's misses, counted before anything is added, are its measurement; then
     each distinct active set among them is evaluated with the thinness threshold of the cover
@@ -237,8 +237,8 @@ def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST):
     the regions of its ``k`` nearest reference points (``ref_x`` (p, n), held by regions
     ``ref_k`` (p,)), or -1: a strict test of that region's rows, the same as :func:`_held`'s,
     so a parameter found here is covered (and feasible) with no QP. The regions are large
-    against the samples' spacing, so on both-constraints-case1 this settles about 95 % of the
-    samples inside the outer bound (scipy's k-d tree; rebuilt each batch)."""
+    against the samples' spacing: with the cart bound on 20 steps and a 99.99 % target, 9,242
+    of the 49,152 sampled parameters needed a QP (scipy's k-d tree; rebuilt each batch)."""
     from scipy.spatial import cKDTree
 
     out = np.full(len(th), -1, dtype=np.int64)
