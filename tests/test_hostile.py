@@ -264,12 +264,18 @@ def good_file(tmp_path_factory):
 
 
 def _mutations():
+    # (a key changed twice may already be text: the numeric mutations leave it as it is)
     def scale(a, rng):
+        if np.asarray(a).dtype.kind not in "biuf":
+            return a
         with np.errstate(over="ignore"):
             return a * rng.choice([-1.0, 0.5, 2.0, 1e300])
 
     def poke(a, rng):
-        a = np.array(a, dtype=float, copy=True)
+        try:
+            a = np.array(a, dtype=float, copy=True)
+        except (TypeError, ValueError):
+            return a
         if a.size:
             a.flat[rng.integers(a.size)] = rng.choice([np.nan, np.inf, 1e15, -7.0])
         return a
@@ -278,8 +284,10 @@ def _mutations():
         return np.asarray(a).ravel()[: max(0, np.size(a) - 1)]
 
     def retype(a, rng):
-        options = ["text", np.int64(10**15), np.asarray(a).astype(np.int8)]
-        return options[rng.integers(len(options))]
+        pick = rng.integers(3)
+        if pick == 2 and np.asarray(a).dtype.kind in "biuf":
+            return np.asarray(a).astype(np.int8)
+        return ["text", np.int64(10**15), "text"][pick]
 
     return {"scale": scale, "poke": poke, "reshape": reshape, "retype": retype}
 
