@@ -31,9 +31,9 @@ def _kernels(count=True):
     if kernels is None and count:
         _STARTED["formed"] += 1
         if _STARTED["formed"] > _NUMPY_FIRST:
-            from dipctl.mpqp import kernels
+            import dipctl.mpqp.kernels  # (the module itself, not the package's namespace)
 
-            _STARTED["kernels"] = kernels
+            _STARTED["kernels"] = dipctl.mpqp.kernels
     return kernels
 
 
