@@ -102,47 +102,49 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     bb_c, bb_h = 0.5 * (bbox[1] + bbox[0]), 0.5 * (bbox[1] - bbox[0])
     loose = Rn @ bb_c + np.abs(Rn) @ bb_h <= rn - _REDUNDANCY_SLOP
     alive &= facet | ~loose
-    # daqp's minrep (one least-distance solve per row, in C: ~10 µs a row against ~90 µs for an
-    # LP through Python) names the rows whose plane meets the polytope: those are kept with no
-    # LP of their own (a redundant row it keeps by its loose tolerances is harmless). A row it
-    # calls redundant may be a shallow facet, so each of those is proved redundant, or kept:
+
+    def keeps(i, Rlp, rlp, exact):
+        """Whether row i stays: max R_i θ̃ over the rows ``Rlp θ̃ ≤ rlp`` (a superset of the
+        polytope: the other rows, or fewer) by one LP. The LP can be off by a few 1e-7 on thin
+        slabs, so a row is dropped only when the maximum is below r_i - _REDUNDANCY_SLOP: a
+        slightly redundant row may stay (harmless), a facet is never dropped. A kept row's exit
+        heads for the maximiser; its reach is known now when ``Rlp`` holds every row alive
+        (``exact``), else it is checked at the end."""
+        x, ok = _lp_min(Rlp, rlp, -Rn[i], n, counter)
+        if ok and Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP:
+            return False
+        rise = Rn[i] @ (x - cc)
+        if ok and rise > slack[i] > 0:
+            ex_dir[i] = (x - cc) / rise
+            ex_pt[i] = cc + slack[i] * ex_dir[i]
+            if exact:
+                ex_reach[i] = rise - slack[i]
+        return True
+
     undecided = ~facet & alive
     if 0 < undecided.sum() <= _FEW_UNDECIDED:
         # A few rows (small problems): one LP each over the other remaining rows; a dropped
         # row leaves the later tests too. minrep and the pair test would cost more than this.
         for i in np.flatnonzero(undecided):
             alive[i] = False
-            x, ok = _lp_min(Rn[alive], rn[alive], -Rn[i], n, counter)
-            if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
-                alive[i] = True
-                rise = Rn[i] @ (x - cc)
-                if ok and rise > slack[i] > 0:
-                    ex_dir[i] = (x - cc) / rise
-                    ex_pt[i] = cc + slack[i] * ex_dir[i]
-                    ex_reach[i] = rise - slack[i]
+            alive[i] = keeps(i, Rn[alive], rn[alive], True)
     elif undecided.any():
+        # daqp's minrep (one least-distance solve per row, in C: ~10 µs a row against ~90 µs
+        # for an LP through Python) names the rows whose plane meets the polytope: those are
+        # kept with no LP of their own (a redundant row it keeps by its loose tolerances is
+        # harmless). A row it calls redundant may be a shallow facet, so each of those is
+        # proved redundant (by a nearly parallel row, else by an LP over the rows minrep keeps
+        # and the certified facets, a superset of the polytope), or kept.
         sub = np.flatnonzero(alive)
         red = daqp.minrep(np.ascontiguousarray(Rn[sub]), rn[sub])
         undecided[sub[red == 0]] = False
-        # The LPs below run over the rows minrep keeps (and the certified facets): a superset
-        # of the polytope, so a maximum below r_i there proves row i redundant here too.
         ref = alive & ~undecided
         alive[undecided] = False
         undecided[undecided] = ~_pair_redundant(Rn[undecided], rn[undecided], Rn[ref], rn[ref],
                                                 bb_c, bb_h)
         Rr, rr = Rn[ref], rn[ref]
         for i in np.flatnonzero(undecided):
-            # Row i is redundant iff max R_i θ̃ over the polytope is ≤ r_i. The LP can be off by
-            # a few 1e-7 on thin slabs, so a row is dropped only when the maximum is below
-            # r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet is
-            # never dropped.
-            x, ok = _lp_min(Rr, rr, -Rn[i], n, counter)
-            if not ok or Rn[i] @ x > rn[i] - _REDUNDANCY_SLOP:
-                alive[i] = True
-                rise = Rn[i] @ (x - cc)
-                if ok and rise > slack[i] > 0:  # (its reach is checked at the end)
-                    ex_dir[i] = (x - cc) / rise
-                    ex_pt[i] = cc + slack[i] * ex_dir[i]
+            alive[i] = keeps(i, Rr, rr, False)
     alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
@@ -206,8 +208,7 @@ def _checked_exits(R, r, pt, dr, reach, cc, slack, which):
         inside = ~np.any((gap < -1e-9) & ~own, axis=1)
         onplane = np.abs(gap[own]) <= 1e-9
         ok = inside & onplane
-        reach[rows[ok]] = np.maximum(t[ok].min(axis=1), 0.0)
-        reach[rows[~ok]] = 0.0
+        reach[rows[ok]] = np.maximum(t[ok].min(axis=1), 0.0)  # (the others stay 0)
         fallback[rows[~ok]] = attempt == 0
     return pt, dr, reach
 
