@@ -21,12 +21,6 @@ _LOCATE_ALL_ENTRIES = 20_000_000
 CHECK_CENTRES = 500
 
 
-def _certify(part, r, theta, rtol):
-    """True when region r's law at θ (ntheta,) is a KKT point of the QP at θ (see
-    :func:`_certify_many`)."""
-    return bool(_certify_many(part, r, np.atleast_2d(theta), rtol)[0])
-
-
 def _certify_many(part, r, thetas, rtol):
     """Whether region r's law at each θ of ``thetas`` (q, ntheta) is a KKT point of the QP at
     θ, (q,) bool, in the problem's own units: every row met, stationarity over the region's
@@ -140,7 +134,7 @@ def _locate_by_active_set(part, U, feasible):
 
 def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHECK_RTOL) -> dict:
     """A partition's check of itself: its law certified as the QP's optimum (KKT, in the
-    problem's own units: :func:`_certify`) at up to ``CHECK_CENTRES`` Chebyshev centres and at
+    problem's own units: :func:`_certify_many`) at up to ``CHECK_CENTRES`` Chebyshev centres and at
     ``samples`` uniform parameters of the box (seeded), of which those where the QP is
     infeasible must lie in no region (on a large partition only the first
     ``CHECK_INFEASIBLE`` are located); and its coverage: the share of the
