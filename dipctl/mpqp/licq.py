@@ -56,7 +56,6 @@ def _licq_factor(nrm, act):
     )
 
 
-
 def _licq_small(MM, act):
     """:func:`_licq_factor` for 1 to 3 active rows, unrolled (the same operations in the same
     order as its loops, so the same bits, in a fifth of the time: most candidates of the

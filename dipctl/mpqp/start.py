@@ -7,8 +7,9 @@ from __future__ import annotations
 import daqp
 import numpy as np
 
+from dipctl.mpqp.lp import _lp_bounds
 from dipctl.mpqp.prune import _joint_rows
-from dipctl.mpqp.tolerances import _HIGHS_OPTIONS, _INF
+from dipctl.mpqp.tolerances import _HIGHS_OPTIONS
 
 
 def _initial_active_set(nrm, counter, theta_s=None):
@@ -48,22 +49,19 @@ def _qp_active_set(nrm, theta_s, counter):
     return np.flatnonzero(info["lam"] > 0).tolist()
 
 
-#: (m, nz) -> daqp's constant arguments of the least-distance QP (see _qp_constants).
+#: nz -> H = I (nz, nz) and f = 0 (nz,) of the least-distance QP (see _qp_active_set).
 _QP_CONSTANTS = {}
 
 
 def _qp_constants(m, nz):
     """The constant arguments of the least-distance QP with m rows and nz variables: H = I
-    (nz, nz), f = 0 (nz,), lower bounds -inf (m,) and sense flags 0 (m,) int32, made once
-    per size (daqp reads them only, as in :func:`dipctl.mpqp.lp._lp_bounds`): making them
-    on every call cost about half as much as the solve."""
-    got = _QP_CONSTANTS.get((m, nz))
+    (nz, nz), f = 0 (nz,) made once per size, and the lower bounds -inf (m,) and sense flags
+    (m,) of :func:`dipctl.mpqp.lp._lp_bounds` (daqp reads them only): making them on every
+    call cost about half as much as the solve."""
+    got = _QP_CONSTANTS.get(nz)
     if got is None:
-        if len(_QP_CONSTANTS) > 16:
-            _QP_CONSTANTS.clear()  # (a long-lived process building many problems)
-        got = (np.eye(nz), np.zeros(nz), np.full(m, -_INF), np.zeros(m, dtype=np.int32))
-        _QP_CONSTANTS[(m, nz)] = got
-    return got
+        got = _QP_CONSTANTS[nz] = (np.eye(nz), np.zeros(nz))
+    return (*got, *_lp_bounds(m))
 
 
 def _feasible_parameter(nrm, counter):
