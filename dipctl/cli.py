@@ -419,14 +419,33 @@ def _build_doc(sc, res) -> dict:
         # scenario's closed loop (regions kept however thin)
         "coverage": part.stats.get("coverage"),
         "coverage_samples": part.stats.get("coverage_samples"),
-        # with regions.coverage: the target, the share the refinement measured, and whether met
+        # with regions.coverage: the target, the share the refinement measured on its last
+        # confirmation (a fresh sample, the partition frozen) and that share's 95 % lower
+        # bound, the feasible states behind them, and whether the bound meets the target
         "coverage_target": part.stats.get("coverage_target"),
         "coverage_estimate": part.stats.get("coverage_estimate"),
+        "coverage_lower": part.stats.get("coverage_lower"),
+        "coverage_estimate_samples": part.stats.get("coverage_estimate_samples"),
+        "coverage_confirmed": part.stats.get("coverage_confirmed"),
         "coverage_met": part.stats.get("coverage_met"),
         "check_failed": part.stats.get("check_failed"),
         "cover_added": part.stats.get("cover_added"),
         "active_sets": [{"active": a, "regions": n} for a, n in _active_set_counts(res)],
     }
+
+
+def _target_rows(doc):
+    """The coverage target's row of build-regions' table (none without a target)."""
+    if doc["coverage_target"] is None:
+        return []
+    est, low = doc["coverage_estimate"], doc["coverage_lower"]
+    verdict = "met" if doc["coverage_met"] else "NOT met"
+    if est is None:
+        return [("coverage target", f"{100 * doc['coverage_target']:g} %: {verdict}")]
+    kind = "a frozen-partition sample" if doc["coverage_confirmed"] else "the search's window"
+    return [("coverage target", f"{100 * doc['coverage_target']:g} %: {verdict} "
+             f"({100 * est:.3f} %, 95 % lower bound {100 * (low or 0.0):.3f} %, on {kind} of "
+             f"{doc['coverage_estimate_samples']} feasible states)")]
 
 
 @app.command("build-regions")
@@ -468,6 +487,7 @@ def build_regions(
             ("build time (s)", fmt(doc["build_seconds"])),
             ("coverage of the feasible box (sampled)", "—" if doc["coverage"] is None
              else f"{100 * doc['coverage']:.2f} % of {doc['coverage_samples']} states"),
+            *_target_rows(doc),
             ("cache", ("hit, loaded in " + fmt(doc["load_seconds"]) + " s") if doc["cache_hit"]
              else "built and stored" if doc["stored"] else "built in memory, not stored"),
             ("cache file", doc["cache_file"] if doc["stored"] else "(none: folder not writable)")]

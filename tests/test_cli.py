@@ -204,6 +204,20 @@ BUILD_KEYS = {"scenario", "regions", "box", "tolerance", "constraints", "lps", "
               "cache_hit", "cache_file", "lqr_gain"}
 
 
+def test_build_regions_reports_the_coverage_target_and_its_confirmation(tmp_path):
+    path = tmp_path / "target.yaml"
+    path.write_text("name: target\nregions: {coverage: 0.999}\n")
+    r = invoke("build-regions", path, "--cache-dir", tmp_path / "cache", "--json")
+    assert r.exit_code == 0, r.output
+    d = strict_json(r.stdout)
+    assert d["coverage_target"] == 0.999 and d["coverage_met"] is True
+    assert d["coverage_confirmed"] is True and d["coverage_estimate_samples"] >= 10_000
+    assert 0.999 <= d["coverage_lower"] <= d["coverage_estimate"] <= 1.0
+    table = invoke("build-regions", path, "--cache-dir", tmp_path / "cache")
+    assert table.exit_code == 0, table.output
+    assert "99.9 %: met" in table.stdout and "frozen-partition" in table.stdout
+
+
 def test_build_regions_then_cache_hit_then_verify(tmp_path):
     cache = tmp_path / "cache"
     r1 = invoke("build-regions", "paper-case1", "--cache-dir", cache, "--json")

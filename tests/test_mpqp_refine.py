@@ -205,3 +205,77 @@ def test_near_held_finds_only_regions_that_hold_the_point():
     # A reference point whose region does not hold the sample never lends it that region.
     wrong = _near_held(fin, th, ref_x, np.array([1, 0]), 0.0, k=1)
     assert np.all(wrong == -1)
+
+
+def test_the_confirmations_lower_bound_is_clopper_pearson():
+    # Independent reference: the bound p is where P(at most m misses | miss rate 1 - p) = 5 %.
+    from scipy.stats import binom
+
+    from dipctl.mpqp.refine import _confirm_size, _lower_bound
+
+    for f, m in ((30_000, 0), (10_000, 4), (2_500, 11)):
+        low = _lower_bound(f, m)
+        assert binom.cdf(m, f, 1.0 - low) == pytest.approx(0.05, rel=1e-6)
+    assert _lower_bound(30_000, 0) == pytest.approx(0.05 ** (1 / 30_000), rel=1e-12)
+    assert _lower_bound(5, 5) == 0.0
+    size, allowed = _confirm_size(0.999)
+    assert size == 10_000 and allowed == 4  # 9.15 / (1 - target) states carry 4 misses
+    assert _lower_bound(size, allowed) >= 0.999 > _lower_bound(size, allowed + 1)
+    assert _confirm_size(1.0)[1] == -1  # a target of 100 % is never confirmed
+
+
+class _FakeMeasure:
+    """Batches of 1,000 feasible parameters with the given misses each (one active set)."""
+
+    def __init__(self, misses):
+        self.misses, self.fin = list(misses), type("F", (), {"r": []})()
+
+    def batch(self, th):
+        m = self.misses.pop(0)
+        return 1000, ({7: [th[0]] * m} if m else {})
+
+
+@pytest.mark.parametrize(("misses", "want"), [
+    ([0] * 10, ("met", 10_000, 0)),
+    ([1, 0, 1, 0, 1, 0, 1, 0, 0, 0], ("met", 10_000, 4)),  # the most a pass allows
+    ([1, 0, 1, 0, 1, 0, 1, 0, 1, 0], (None, 9_000, 5)),  # one more fails, as soon as seen
+    ([5] + [0] * 9, (None, 1_000, 5)),
+])
+def test_a_confirmation_passes_only_on_few_enough_misses(misses, want):
+    from dipctl.mpqp.refine import _confirm
+
+    f, m, missed, stopped = _confirm(_FakeMeasure(misses), 0, 1, 2, 10_000, 4,
+                                     lambda: None, [], 0.0)
+    assert (stopped, f, m) == want
+    assert sum(len(xs) for xs in missed.values()) == m
+
+
+def test_a_lucky_search_is_not_reported_as_met(monkeypatch):
+    # Break the search: it never adds a region, and its trigger fires after every batch. The
+    # walk's partition misses the sliver (5e-4 of the box), so every confirmation (100,000
+    # states for 99.99 %, of which ~50 fall in the sliver) must fail, and the build must stop
+    # at its time limit saying the target was not met, with the honest estimate.
+    import dipctl.mpqp.refine as refine
+
+    monkeypatch.setattr(refine, "_met", lambda history, target: True)
+    monkeypatch.setattr(refine._Measure, "seed", lambda self, missed: 0)
+    H, F, G, W, S, lo, hi = _problem()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.9999,
+                          time_limit=1.0)
+    st = part.stats
+    assert part.n_regions == 2 and st["coverage_met"] is False
+    assert st["coverage_confirmed"] is True and st["refine_confirmations"] >= 1
+    assert st["coverage_estimate"] < 0.9999  # the sliver's share shows
+    assert st["coverage_lower"] < st["coverage_estimate"]
+    assert any("coverage target 99.99 % was not met" in str(w.message) for w in caught)
+
+
+def test_a_met_target_is_confirmed_on_a_fresh_sample():
+    H, F, G, W, S, lo, hi = _problem()
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    st = part.stats
+    assert st["coverage_met"] and st["coverage_confirmed"]
+    assert st["coverage_estimate_samples"] >= 10_000
+    assert st["coverage_lower"] >= 0.999

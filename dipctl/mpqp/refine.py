@@ -24,7 +24,7 @@ from dipctl.mpqp.walk import _step_active_set, _task
 
 #: Uniform parameters per batch (each costs one QP, ~20-50 µs; a batch is measured, then seeds).
 _BATCH = 8192
-#: The coverage estimate rests on at least this many sampled feasible parameters that were
+#: The search's running estimate rests on at least this many sampled feasible parameters
 #: measured before any region was seeded from them (or 3 / (1 - target), whichever is larger,
 #: capped at _WINDOW_MAX): 3 misses in 30,000 for a target of 99.99 %.
 _WINDOW_MIN = 2000
@@ -41,127 +41,246 @@ def _window(target):
 def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     """Seed regions from uncovered sampled parameters until the coverage ``target`` is met.
 
-    Each batch of ``_BATCH`` uniform parameters of the scaled box (seeded by ``seed``; a stream
-    of its own, independent of the repair samples and of :func:`~dipctl.mpqp.check.check_partition`)
-    gets one QP per parameter (in ``pool``'s workers) unless it lies beyond the walk's border
-    facets (:func:`_outer`; ~73 % of the box on both-constraints-case1) or in the region of a
-    nearby reference point (:func:`_near_held`): infeasible ones do not count; a feasible
-    one is covered when the region of its optimal active set (or, failing that, any region)
-    holds it. The batch's misses, counted before anything is added, are its measurement; then
-    each distinct active set among them is evaluated with the thinness threshold of the cover
-    pass (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept. The estimate is the share
-    covered over the most recent batches holding at least :func:`_window` feasible
-    parameters: conservative, since the earlier of them were measured before later regions were
-    added. It stops when the target is met with confidence (:func:`_met`), when a window's
-    misses could not be given a region (lower-dimensional slivers, or rounding on a shared
-    facet), or at the
-    ``limits`` (time, regions; it stops there and says so, it does not raise).
+    Two kinds of batch of ``_BATCH`` uniform parameters of the scaled box, each measured by
+    :func:`_measure` (one QP per parameter, in ``pool``'s workers, unless the walk's border
+    facets or a nearby region settle it):
 
-    Returns a dict for the stats: ``coverage_target``, ``coverage_estimate``,
-    ``coverage_estimate_samples`` (feasible parameters behind it), ``coverage_met``,
-    ``refine_added`` (regions added), ``refine_samples`` (parameters drawn),
+    - the *search* (seeded by ``seed``; a stream of its own, independent of the repair samples
+      and of :func:`~dipctl.mpqp.check.check_partition`): each distinct optimal active set
+      among a batch's misses is evaluated with the thinness threshold of the cover pass
+      (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept. Its running share covered, over
+      the most recent batches holding :func:`_window` feasible parameters, only says when to
+      confirm (:func:`_met`): it is optimistic where it is read, because it is read after every
+      batch and the first lucky window stops it. On both-constraints-case1 with a 99.9 %
+      target it said 99.955 % where three independent samples of 40,000 states then found
+      99.889-99.899 %.
+    - the *confirmation* (:func:`_confirm`; fresh streams): the partition frozen, a fixed
+      number of feasible parameters (:func:`_confirm_size`); the target is met when the
+      one-sided 95 % Clopper-Pearson lower bound of the share covered reaches it. If it does
+      not, its misses seed regions too and the search goes on.
+
+    It stops when a confirmation passes ("met"), when a window's misses could not be given a
+    region (lower-dimensional slivers, or rounding on a shared facet: "stalled"), or at the
+    ``limits`` ("time_limit", "max_regions": it stops there and says so, it does not raise).
+
+    Returns a dict for the stats: ``coverage_target``, ``coverage_estimate`` and
+    ``coverage_estimate_samples`` (the share covered and the feasible parameters behind it:
+    the last confirmation's if one ran, else the search's last window), ``coverage_lower``
+    (its 95 % lower bound), ``coverage_confirmed`` (whether the estimate is a confirmation's),
+    ``coverage_met``, ``refine_added`` (regions added), ``refine_samples`` (parameters drawn),
+    ``refine_qp_samples`` (of them, those that needed a QP), ``refine_confirmations``,
     ``refine_stopped`` ("met", "stalled", "time_limit" or "max_regions"), ``refine_trace``
-    (per batch: seconds since the build began, the estimate then, its feasible samples, regions).
+    (per batch: seconds since the build began, the estimate then, its feasible samples,
+    regions).
     """
-    from dipctl.regions import LOCATE_EPS
-
-    max_regions, time_limit, _progress = limits
+    max_regions, time_limit, progress = limits
     n = nrm.E.shape[1]
     rng = np.random.default_rng([int(seed), 14])
     need = _window(target)
-    visited = state["visited"]
-    region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
-    history = []  # (feasible, misses, added) per batch, in order
-    added = drawn = 0
+    size, allowed = _confirm_size(target)
+    meas = _Measure(nrm, counter, pool, fin, state, _outer(state.get("boundary", ()), counter, n))
+    history = []  # (feasible, misses, added) per search batch since the last confirmation
     trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
-    seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
-    B, b = _outer(state.get("boundary", ()), counter, n)
-    # Reference points with the region that holds them, for _near_held: every region's
-    # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
-    ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
-    ref_k = np.arange(len(ref_x), dtype=np.int64)
-    qp_samples = 0
+    estimate = (0, 0, False)  # (feasible, misses, from a confirmation)
+    confirmations = 0
+
+    def limit_hit():
+        if progress is not None:
+            progress(len(fin.r), 0, time.perf_counter() - t0)
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            return "time_limit"
+        if max_regions is not None and len(fin.r) > max_regions:
+            return "max_regions"
+        return None
+
     while stopped is None:
-        th = rng.uniform(-1.0, 1.0, size=(_BATCH, n))
-        drawn += _BATCH
+        feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        misses = sum(len(xs) for xs in missed.values())
+        added = meas.seed(missed)
+        history.append((feasible, misses, added))
+        win_f = win_m = win_a = 0
+        for f, m_, a in reversed(history):  # the running estimate: the last window of `need`
+            win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
+            if win_f >= need:
+                break
+        estimate = (win_f, win_m, False)
+        trace.append(_trace_row(t0, estimate, fin))
+        if allowed >= 0 and _met(history, target):
+            confirmations += 1
+            f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
+                                              limit_hit, trace, t0)
+            estimate = (f, m_, True)
+            if stopped is None:
+                meas.seed(missed)  # (its misses are spent: the next confirmation draws afresh)
+                history = []
+        elif win_f >= need and win_m and not win_a:
+            stopped = "stalled"
+        if stopped is None:
+            stopped = limit_hit()
+    f, m_, confirmed = estimate
+    state["refine_added"] = meas.added
+    return {
+        "coverage_target": float(target),
+        "coverage_estimate": 1.0 - m_ / f if f else None,
+        "coverage_estimate_samples": int(f),
+        "coverage_lower": _lower_bound(f, m_) if f else None,
+        "coverage_confirmed": bool(confirmed),
+        "coverage_met": stopped == "met",
+        "refine_added": int(meas.added),
+        "refine_samples": int(meas.drawn),
+        "refine_qp_samples": int(meas.qp_samples),
+        "refine_confirmations": int(confirmations),
+        "refine_stopped": stopped,
+        "refine_trace": trace,
+    }
+
+
+def _trace_row(t0, estimate, fin):
+    f, m_, _ = estimate
+    return (time.perf_counter() - t0, 1.0 - m_ / f if f else None, int(f), len(fin.r))
+
+
+def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
+    """The ``k``-th confirmation: the partition frozen, batches of a fresh stream until
+    ``size`` feasible parameters are measured; it passes if at most ``allowed`` of them are
+    missed (:func:`_confirm_size`), and gives up as soon as more are (that cannot make a
+    pass more likely, so it does not weaken the bound), or at a limit.
+
+    Returns (feasible, misses, {mask: [missed parameters]}, "met" or a limit's name or None)."""
+    rng = np.random.default_rng([int(seed), 15, int(k)])
+    f = m_ = 0
+    missed_all = {}
+    while True:
+        feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        f += feasible
+        m_ += sum(len(xs) for xs in missed.values())
+        for mk, xs in missed.items():
+            missed_all.setdefault(mk, []).extend(xs)
+        trace.append(_trace_row(t0, (f, m_, True), meas.fin))
+        if m_ > allowed:
+            return f, m_, missed_all, None
+        if f >= size:
+            return f, m_, missed_all, "met"
+        hit = limit_hit()
+        if hit:
+            return f, m_, missed_all, hit
+
+
+#: Feasible parameters a confirmation measures: 10 / (1 - target) (a pass then allows 4
+#: misses, and a partition missing a third of what the target allows passes ~3 times in 4),
+#: at most _CONFIRM_MAX.
+_CONFIRM_SCALE = 10.0
+_CONFIRM_MAX = 2_000_000
+#: One-sided confidence of the confirmation's lower bound.
+_CONFIDENCE = 0.95
+
+
+def _lower_bound(feasible, misses):
+    """The one-sided Clopper-Pearson lower bound, at ``_CONFIDENCE``, of the share covered
+    when ``misses`` of ``feasible`` sampled feasible parameters were in no region."""
+    from scipy.stats import beta
+
+    if misses >= feasible:
+        return 0.0
+    return float(beta.ppf(1.0 - _CONFIDENCE, feasible - misses, misses + 1))
+
+
+def _confirm_size(target):
+    """(feasible parameters a confirmation measures, the most misses a pass allows) for
+    ``target``; -1 allowed where no confirmation of at most _CONFIRM_MAX can pass (target 1)."""
+    if target >= 1.0:
+        return _CONFIRM_MAX, -1
+    size = int(min(_CONFIRM_MAX, math.ceil(_CONFIRM_SCALE / (1.0 - target))))
+    allowed = -1
+    while allowed + 1 < size and _lower_bound(size, allowed + 1) >= target:
+        allowed += 1
+    return size, allowed
+
+
+class _Measure:
+    """The measurement of sampled parameters against the partition being refined, and the
+    seeding of regions from its misses; holds what batches share (the border, the reference
+    points of :func:`_near_held`, the active sets' regions) and the counts for the stats."""
+
+    def __init__(self, nrm, counter, pool, fin, state, outer):
+        self.nrm, self.counter, self.pool, self.fin, self.state = nrm, counter, pool, fin, state
+        self.B, self.b = outer
+        n = nrm.E.shape[1]
+        self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
+        # Reference points with the region that holds them, for _near_held: every region's
+        # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
+        self.ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
+        self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
+        self.drawn = self.qp_samples = self.added = 0
+
+    def _remember(self, xs, ks):
+        if xs:
+            self.ref_x = np.concatenate([self.ref_x, xs])[-_REF_MAX:]
+            self.ref_k = np.concatenate([self.ref_k, ks])[-_REF_MAX:]
+
+    def batch(self, th):
+        """Measure the scaled parameters ``th`` (q, n): infeasible ones (a parameter-only row
+        fails, beyond the walk's border facets (:func:`_outer`), or the QP says so) do not
+        count; a feasible one is covered when the region of its optimal active set (or,
+        failing that, any region) holds it. Returns (feasible, {mask: [missed parameters]})."""
+        from dipctl.regions import LOCATE_EPS
+
+        nrm, fin = self.nrm, self.fin
+        self.drawn += len(th)
         if len(nrm.t):
-            th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]  # parameter-only rows fail: infeasible
-        th = th[np.all(th @ B.T <= b + _OUTER_EPS, axis=1)]  # beyond the border: infeasible
+            th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
+        th = th[np.all(th @ self.B.T <= self.b + _OUTER_EPS, axis=1)]
         # Most samples lie in the region of a sample seen before nearby: tested first (no QP).
-        where = _near_held(fin, th, ref_x, ref_k, LOCATE_EPS)
+        where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS)
         ask = th[where < 0]
-        qp_samples += len(ask)
+        self.qp_samples += len(ask)
         masks = []
-        for mask, lps, qps in pool.map(_step_active_set, ask):
-            counter.lps += lps
-            counter.qps += qps
+        for mask, lps, qps in self.pool.map(_step_active_set, ask):
+            self.counter.lps += lps
+            self.counter.qps += qps
             masks.append(mask)
-        feasible, misses = int(np.sum(where >= 0)), 0
-        missed = {}  # mask -> the first sample it was the active set of
+        feasible = int(np.sum(where >= 0))
+        missed = {}
         new_x, new_k = [], []
-        bb = np.asarray(fin.bbox).reshape(-1, 2, n)
+        bb = np.asarray(fin.bbox).reshape(-1, 2, th.shape[1])
         for x, mask in zip(ask, masks, strict=True):
             if mask is None:
                 continue
             feasible += 1
-            k = _held(fin, bb, region_of.get(mask), x, LOCATE_EPS)
+            k = _held(fin, bb, self.region_of.get(mask), x, LOCATE_EPS)
             if k < 0:
-                misses += 1
-                missed.setdefault(mask, x)
+                missed.setdefault(mask, []).append(x)
             else:
                 new_x.append(x)
                 new_k.append(k)
-        batch_added = 0
-        todo = [(mk, x) for mk, x in missed.items() if visited.get(mk) != _KEPT]
-        for (mask, _status, region, lps, qps), (_mk, x) in zip(pool.map(seeded, todo), todo,
-                                                                strict=True):
-            counter.lps += lps
-            counter.qps += qps
-            state["candidates"] += 1
+        self._remember(new_x, new_k)
+        return feasible, missed
+
+    def seed(self, missed):
+        """Give each active set of ``missed`` ({mask: [parameters]}) its region, kept however
+        thin (as the cover pass does); returns how many were added."""
+        visited = self.state["visited"]
+        todo = [(mk, xs[0]) for mk, xs in missed.items() if visited.get(mk) != _KEPT]
+        seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
+        added, new_x, new_k = 0, [], []
+        for (mask, _status, region, lps, qps), (_mk, x) in zip(self.pool.map(seeded, todo),
+                                                                todo, strict=True):
+            self.counter.lps += lps
+            self.counter.qps += qps
+            self.state["candidates"] += 1
             if region is None:
                 continue
             act_r, Rm, rm, cc, rad, bbox, law, _facets = region
-            fin.add(Rm, rm, act_r, bbox, cc, rad, law)
-            region_of[mask] = len(fin.acts) - 1
+            self.fin.add(Rm, rm, act_r, bbox, cc, rad, law)
+            self.region_of[mask] = len(self.fin.acts) - 1
             visited[mask] = _KEPT
-            batch_added += 1
+            added += 1
             new_x += [x, cc]
-            new_k += [len(fin.acts) - 1] * 2
-        if new_x:
-            ref_x = np.concatenate([ref_x, new_x])[-_REF_MAX:]
-            ref_k = np.concatenate([ref_k, new_k])[-_REF_MAX:]
-        added += batch_added
-        history.append((feasible, misses, batch_added))
-        win_f = win_m = win_a = 0
-        for f, m_, a in reversed(history):  # the estimate: the last window of `need`
-            win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
-            if win_f >= need:
-                break
-        met = _met(history, target)
-        now = time.perf_counter()
-        trace.append((now - t0, 1.0 - win_m / win_f if win_f else None, int(win_f), len(fin.r)))
-        if met:
-            stopped = "met"
-        elif win_f >= need and win_m and not win_a:
-            stopped = "stalled"
-        elif time_limit is not None and now - t0 > time_limit:
-            stopped = "time_limit"
-        elif max_regions is not None and len(fin.r) > max_regions:
-            stopped = "max_regions"
-    estimate = 1.0 - win_m / win_f if win_f else None
-    state["refine_added"] = added
-    return {
-        "coverage_target": float(target),
-        "coverage_estimate": estimate,
-        "coverage_estimate_samples": int(win_f),
-        "coverage_met": stopped == "met",
-        "refine_added": int(added),
-        "refine_samples": int(drawn),
-        "refine_qp_samples": int(qp_samples),
-        "refine_stopped": stopped,
-        "refine_trace": trace,
-    }
+            new_k += [len(self.fin.acts) - 1] * 2
+        self._remember(new_x, new_k)
+        self.added += added
+        return added
 
 
 #: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
@@ -204,13 +323,11 @@ def _outer(boundary, counter, n):
 
 
 def _met(history, target):
-    """Whether the most recent batches of ``history`` ((feasible, misses, added) each) show
-    the target met with confidence: some window of them, newest first, in which
+    """Whether the most recent search batches of ``history`` ((feasible, misses, added) each)
+    are worth a confirmation: some window of them, newest first, in which
     misses + 3 <= (1 - target) x feasible (the rule of three: no miss among 3 / (1 - target)
-    states bounds the miss rate by 1 - target at about 95 % confidence; each miss asks for
-    1 / (1 - target) states more). A plain "estimate >= target" would stop on the first lucky
-    window: on cart-push it stopped at 2 misses in 32,768 states where an independent sample
-    then found 17 in 40,000."""
+    states). Read after every batch, this is only a trigger: with a 99.9 % target it fired at
+    99.955 % on a partition covering 99.89 %, which is why :func:`_confirm` decides."""
     f_sum = m_sum = 0
     for f, m_, _a in reversed(history):
         f_sum, m_sum = f_sum + f, m_sum + m_

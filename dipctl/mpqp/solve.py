@@ -96,11 +96,13 @@ def solve_mpqp(
         A coverage target in (0, 1]: after the walk, seeded uniform parameters of the box
         measure the share of the feasible ones that the partition holds, and each feasible
         one in no region gets the region of its optimal active set, kept however thin (as for
-        ``cover``), until the measured share meets the target, or the time or region limit
+        ``cover``), until a confirmation on a fresh sample, the partition frozen, shows the
+        target met at 95 % confidence (one-sided Clopper-Pearson), or the time or region limit
         stops the refinement (then an :class:`AccuracyWarning` says what it reached; no
         error). ``stats["coverage_estimate"]`` is the share measured (on
-        ``stats["coverage_estimate_samples"]`` feasible parameters, each measured before any
-        region was seeded from it), ``stats["coverage_met"]`` whether it meets the target,
+        ``stats["coverage_estimate_samples"]`` feasible parameters; the last confirmation's
+        if ``stats["coverage_confirmed"]``), ``stats["coverage_lower"]`` its 95 % lower bound,
+        ``stats["coverage_met"]`` whether that bound meets the target,
         ``stats["refine_added"]`` the regions added (see :mod:`dipctl.mpqp.refine`).
     executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
         Where the exploration's large rounds run (:mod:`dipctl.executor`): the forked pool of
@@ -346,8 +348,10 @@ def _solve(
 
         est = stats.get("coverage_estimate")
         reached = "no feasible parameter was sampled" if est is None else (
-            f"reached {100 * est:.3f} % of {stats['coverage_estimate_samples']} sampled "
-            f"feasible parameters with {part['n_regions']} regions")
+            f"reached {100 * est:.3f} % (95 % lower bound "
+            f"{100 * stats.get('coverage_lower', 0.0):.3f} %) of "
+            f"{stats['coverage_estimate_samples']} sampled feasible parameters with "
+            f"{part['n_regions']} regions")
         warnings.warn(AccuracyWarning(
             f"solve_mpqp: the coverage target {100 * coverage:g} % was not met: {reached} "
             f"(stopped: {refine_stopped}); raise the time "
