@@ -279,3 +279,36 @@ def test_a_met_target_is_confirmed_on_a_fresh_sample():
     assert st["coverage_met"] and st["coverage_confirmed"]
     assert st["coverage_estimate_samples"] >= 10_000
     assert st["coverage_lower"] >= 0.999
+
+
+def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
+    # z*(θ) = max(0, θ, 2θ - w, 3θ - 3w): two slivers side by side, [0, w] (row 1 active) and
+    # [w, 2w] (row 2), both of radius w/2 = 5e-4 < tol, so the walk drops both. The
+    # measurement is made to report only the first missed active set it ever sees: the other
+    # sliver can then come only from the step across the first one's facet, at the local
+    # tolerance 1e-4, which its radius passes.
+    import dipctl.mpqp.refine as refine
+
+    w = W_SLIVER
+    H = np.array([[1.0]])
+    F = np.zeros((1, 1))
+    G = -np.ones((3, 1))
+    W = np.array([0.0, w, 3.0 * w])
+    S = np.array([[-1.0], [-2.0], [-3.0]])
+    lo, hi = np.array([-1.0]), np.array([1.0])
+    real, first = refine._Measure.batch, []
+
+    def one_mask_only(self, th):
+        feasible, missed = real(self, th)
+        if missed and not first:
+            first.append(next(iter(missed)))
+        return feasible, {mk: xs for mk, xs in missed.items() if mk in first}
+
+    monkeypatch.setattr(refine._Measure, "batch", one_mask_only)
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999,
+                      time_limit=5.0)
+    assert part.n_regions == 4 and part.stats["coverage_met"]
+    assert part.stats["refine_neighbours_added"] == 1
+    for th in (0.5 * w, 1.5 * w):  # the hand law on both slivers
+        z = max(0.0, th, 2 * th - w, 3 * th - 3 * w)
+        assert _z(part, th) == pytest.approx(z, abs=1e-12)

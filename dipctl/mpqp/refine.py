@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from dipctl.mpqp.candidate import _KEPT
+from dipctl.mpqp.candidate import _KEPT, _THIN
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
 from dipctl.mpqp.walk import _step_active_set, _task
 
@@ -38,17 +38,19 @@ def _window(target):
     return int(min(_WINDOW_MAX, max(_WINDOW_MIN, math.ceil(3.0 / (1.0 - target)))))
 
 
-def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
+def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     """Seed regions from uncovered sampled parameters until the coverage ``target`` is met.
 
     Two kinds of batch of ``_BATCH`` uniform parameters of the scaled box, each measured by
-    :func:`_measure` (one QP per parameter, in ``pool``'s workers, unless the walk's border
-    facets or a nearby region settle it):
+    :meth:`_Measure.batch` (one QP per parameter, in ``pool``'s workers, unless the walk's
+    border facets or a nearby region settle it):
 
     - the *search* (seeded by ``seed``; a stream of its own, independent of the repair samples
       and of :func:`~dipctl.mpqp.check.check_partition`): each distinct optimal active set
       among a batch's misses is evaluated with the thinness threshold of the cover pass
-      (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept. Its running share covered, over
+      (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept, and the candidates across its
+      facets are tried at a tenth of the walk's ``tol`` (:meth:`_Measure.seed`). Its running
+      share covered, over
       the most recent batches holding :func:`_window` feasible parameters, only says when to
       confirm (:func:`_met`): it is optimistic where it is read, because it is read after every
       batch and the first lucky window stops it. On both-constraints-case1 with a 99.9 %
@@ -67,7 +69,8 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     ``coverage_estimate_samples`` (the share covered and the feasible parameters behind it:
     the last confirmation's if one ran, else the search's last window), ``coverage_lower``
     (its 95 % lower bound), ``coverage_confirmed`` (whether the estimate is a confirmation's),
-    ``coverage_met``, ``refine_added`` (regions added), ``refine_samples`` (parameters drawn),
+    ``coverage_met``, ``refine_added`` (regions added), ``refine_neighbours_added`` (of them,
+    those found by the step from a seeded region), ``refine_samples`` (parameters drawn),
     ``refine_qp_samples`` (of them, those that needed a QP), ``refine_confirmations``,
     ``refine_stopped`` ("met", "stalled", "time_limit" or "max_regions"), ``refine_trace``
     (per batch: seconds since the build began, the estimate then, its feasible samples,
@@ -78,7 +81,8 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
     rng = np.random.default_rng([int(seed), 14])
     need = _window(target)
     size, allowed = _confirm_size(target)
-    meas = _Measure(nrm, counter, pool, fin, state, _outer(state.get("boundary", ()), counter, n))
+    meas = _Measure(nrm, counter, pool, fin, state, _outer(state.get("boundary", ()), counter, n),
+                    tol)
     history = []  # (feasible, misses, added) per search batch since the last confirmation
     trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
@@ -128,6 +132,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed):
         "coverage_confirmed": bool(confirmed),
         "coverage_met": stopped == "met",
         "refine_added": int(meas.added),
+        "refine_neighbours_added": int(meas.neighbours_added),
         "refine_samples": int(meas.drawn),
         "refine_qp_samples": int(meas.qp_samples),
         "refine_confirmations": int(confirmations),
@@ -167,6 +172,11 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
             return f, m_, missed_all, hit
 
 
+#: The local tolerance of the step from a seeded region (:meth:`_Measure.seed`), relative to
+#: the walk's: 1e-4 for the both-constraints scenarios' 1e-3 (1e-5 kept 2,234 more regions in
+#: the same 120 s, and covered the same).
+_LOCAL_TOL = 0.1
+
 #: Feasible parameters a confirmation measures: 10 / (1 - target) (a pass then allows 4
 #: misses, and a partition missing a third of what the target allows passes ~3 times in 4),
 #: at most _CONFIRM_MAX.
@@ -203,8 +213,10 @@ class _Measure:
     seeding of regions from its misses; holds what batches share (the border, the reference
     points of :func:`_near_held`, the active sets' regions) and the counts for the stats."""
 
-    def __init__(self, nrm, counter, pool, fin, state, outer):
+    def __init__(self, nrm, counter, pool, fin, state, outer, tol):
         self.nrm, self.counter, self.pool, self.fin, self.state = nrm, counter, pool, fin, state
+        self.local_tol = tol * _LOCAL_TOL
+        self.tried = set()  # candidates evaluated at the local tolerance
         self.B, self.b = outer
         n = nrm.E.shape[1]
         self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
@@ -212,7 +224,7 @@ class _Measure:
         # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
         self.ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
         self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
-        self.drawn = self.qp_samples = self.added = 0
+        self.drawn = self.qp_samples = self.added = self.neighbours_added = 0
 
     def _remember(self, xs, ks):
         if xs:
@@ -259,25 +271,42 @@ class _Measure:
 
     def seed(self, missed):
         """Give each active set of ``missed`` ({mask: [parameters]}) its region, kept however
-        thin (as the cover pass does); returns how many were added."""
+        thin (as the cover pass does), and then walk one step from each region so added: the
+        candidates across its facets that no region holds yet are evaluated at the local
+        tolerance (``tol`` x :data:`_LOCAL_TOL`), and kept if at least that thick. Slivers
+        come in clusters (a thin region has 43-151 thin neighbours on both-constraints-case1),
+        so a sampled miss points at more missing states than its own region holds: in the
+        same 120 s, the step gave 4,713 regions and 99.93-99.94 % on two independent samples
+        against 1,828 regions and 99.88-99.91 % without it. Returns the regions added."""
         visited = self.state["visited"]
         todo = [(mk, xs[0]) for mk, xs in missed.items() if visited.get(mk) != _KEPT]
-        seeded = functools.partial(_task, tol=_COVER_MIN_RADIUS)
         added, new_x, new_k = 0, [], []
-        for (mask, _status, region, lps, qps), (_mk, x) in zip(self.pool.map(seeded, todo),
-                                                                todo, strict=True):
-            self.counter.lps += lps
-            self.counter.qps += qps
-            self.state["candidates"] += 1
-            if region is None:
-                continue
-            act_r, Rm, rm, cc, rad, bbox, law, _facets = region
-            self.fin.add(Rm, rm, act_r, bbox, cc, rad, law)
-            self.region_of[mask] = len(self.fin.acts) - 1
-            visited[mask] = _KEPT
-            added += 1
-            new_x += [x, cc]
-            new_k += [len(self.fin.acts) - 1] * 2
+        for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
+            nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
+            for (mask, status, region, lps, qps), (_mk, x) in zip(
+                    self.pool.map(functools.partial(_task, tol=tol), todo), todo, strict=True):
+                self.counter.lps += lps
+                self.counter.qps += qps
+                self.state["candidates"] += 1
+                if region is None:
+                    visited.setdefault(mask, status)
+                    continue
+                act_r, Rm, rm, cc, rad, bbox, law, facets = region
+                self.fin.add(Rm, rm, act_r, bbox, cc, rad, law)
+                k = len(self.fin.acts) - 1
+                self.region_of[mask] = k
+                visited[mask] = _KEPT
+                added += 1
+                self.neighbours_added += step
+                new_x += [x, cc] if step == 0 else [cc]
+                new_k += [k] * (2 if step == 0 else 1)
+                if step == 0:
+                    for cands, pt, _dr, _reach, _q in facets:
+                        for cm in cands:
+                            if visited.get(cm) in (None, _THIN) and cm not in self.tried:
+                                nxt.setdefault(cm, pt)
+            self.tried.update(nxt)
+            todo = list(nxt.items())
         self._remember(new_x, new_k)
         self.added += added
         return added

@@ -289,7 +289,7 @@ def _solve(
                 # Last: it is the one stage that stops at the limits instead of raising.
                 if coverage is not None:
                     refined = _refine(nrm, counter, limits, t_limit, state, fin, pool,
-                                      float(coverage), seed)
+                                      float(coverage), seed, tol)
                     # (stats hold finite numbers only: the cache stores and checks them)
                     refine_stopped = refined.pop("refine_stopped")
                     refined.pop("refine_trace")
