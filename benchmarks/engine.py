@@ -110,6 +110,20 @@ def _child(root, scenario, kwargs, check):
     sc = load_scenario(Path(root) / "scenarios" / f"{scenario}.yaml")
     p = dipctl.mpc_problem(sc)
     kwargs = {"tol": float(sc.regions.tolerance), **kwargs}
+    # The refinement's trace (estimate against time) is not a stat (solve drops it): kept from
+    # the refinement's own return value, where the engine has one.
+    import dipctl.mpqp.solve as solve_module
+
+    refined = {}
+    if hasattr(solve_module, "_refine"):
+        real = solve_module._refine
+
+        def keep_trace(*args, **kw):
+            out = real(*args, **kw)
+            refined.update(out)
+            return out
+
+        solve_module._refine = keep_trace
     t0 = time.perf_counter()
     part = solve_mpqp(p.H, p.F, p.G, p.W, p.S, p.lower, p.upper, p.c, **kwargs)
     seconds = time.perf_counter() - t0
@@ -128,9 +142,11 @@ def _child(root, scenario, kwargs, check):
         "peak_mb": peak, "file_mb": size / 2**20, "coverage": ck.get("coverage"),
         "check_failed": ck.get("check_failed"),
         "estimate": part.stats.get("coverage_estimate"),
-        "trace": part.stats.get("refine_trace", []),
-        "refine": {k: part.stats[k] for k in ("refine_added", "refine_samples",
-                                              "refine_qp_samples", "qps") if k in part.stats},
+        "trace": refined.get("refine_trace", []),
+        "refine": {k: part.stats[k] for k in ("refine_added", "refine_neighbours_added",
+                                              "refine_samples", "refine_qp_samples",
+                                              "refine_confirmations", "coverage_lower", "qps")
+                   if k in part.stats},
     }), flush=True)
 
 

@@ -275,9 +275,12 @@ class _Measure:
         candidates across its facets that no region holds yet are evaluated at the local
         tolerance (``tol`` x :data:`_LOCAL_TOL`), and kept if at least that thick. Slivers
         come in clusters (a thin region has 43-151 thin neighbours on both-constraints-case1),
-        so a sampled miss points at more missing states than its own region holds: in the
-        same 120 s, the step gave 4,713 regions and 99.93-99.94 % on two independent samples
-        against 1,828 regions and 99.88-99.91 % without it. Returns the regions added."""
+        so a sampled miss points at more missing states than its own region holds. There,
+        in the same 120 s, an independent 200,000-state sample found 99.944 % covered with
+        the step (6,582 regions) against 99.916 % without it (2,136): a third fewer misses.
+        Each neighbour holds little (stepping across only the 2 or 4 facets nearest the
+        sample gave 99.920 and 99.924 %), so the step costs regions and file size
+        (35 MB against 7.7 MB) for coverage per second. Returns the regions added."""
         visited = self.state["visited"]
         todo = [(mk, xs[0]) for mk, xs in missed.items() if visited.get(mk) != _KEPT]
         added, new_x, new_k = 0, [], []
