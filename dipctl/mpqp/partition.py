@@ -9,8 +9,9 @@ import numpy as np
 
 from dipctl import regions as _regions
 
-#: Version of the engine (part of the cache key the lead computes).
-ENGINE_VERSION = "4"
+#: Version of the engine (part of the cache key the lead computes). 5: a coverage target is
+#: met only when confirmed on a fresh sample (a version-4 file's "met" may not hold).
+ENGINE_VERSION = "5"
 
 
 class BuildLimitError(RuntimeError):

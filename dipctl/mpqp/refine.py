@@ -286,8 +286,10 @@ class _Measure:
         added, new_x, new_k = 0, [], []
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
-            for (mask, status, region, lps, qps), (_mk, x) in zip(
-                    self.pool.map(functools.partial(_task, tol=tol), todo), todo, strict=True):
+            # (the step's regions are not stepped from: their facets' neighbours are not needed)
+            task = functools.partial(_task, tol=tol, facets=step == 0)
+            for (mask, status, region, lps, qps), (_mk, x) in zip(self.pool.map(task, todo), todo,
+                                                                   strict=True):
                 self.counter.lps += lps
                 self.counter.qps += qps
                 self.state["candidates"] += 1

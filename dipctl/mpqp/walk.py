@@ -33,9 +33,10 @@ def _step_active_set(point):
 _TASK = {}
 
 
-def _task(item, tol=None):
-    """Evaluate one candidate; a kept one is also cleaned up, given its law, and its facets'
-    candidate neighbours. Pure given ``_TASK`` (so it runs the same in any worker).
+def _task(item, tol=None, facets=True):
+    """Evaluate one candidate; a kept one is also cleaned up, given its law, and (unless not
+    ``facets``) its facets' candidate neighbours. Pure given ``_TASK`` (so it runs the same in
+    any worker).
 
     ``item`` = (mask, point or None), see :func:`~dipctl.mpqp.candidate._candidate`.
 
@@ -55,9 +56,9 @@ def _task(item, tol=None):
         n = nrm.E.shape[1]
         Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
         law = _affine_law(*_TASK["qp"], nrm.rows[act])
-        facets = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q],
-                   q) for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
-        region = (act, Rm, rm, cc, rad, bbox, law, facets)
+        out = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q], q)
+               for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0] if facets else []
+        region = (act, Rm, rm, cc, rad, bbox, law, out)
     return mask, status, region, counter.lps, counter.qps
 
 
