@@ -312,3 +312,44 @@ def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
     for th in (0.5 * w, 1.5 * w):  # the hand law on both slivers
         z = max(0.0, th, 2 * th - w, 3 * th - 3 * w)
         assert _z(part, th) == pytest.approx(z, abs=1e-12)
+
+
+def test_a_feasible_set_of_no_volume_stops_the_search(monkeypatch):
+    # Every sample measured infeasible (as on a feasible set of no volume): with no time limit
+    # the search must still end, saying the target was not met, instead of drawing forever.
+    import dipctl.mpqp.refine as refine
+
+    monkeypatch.setattr(refine._Measure, "batch", lambda self, th: (
+        setattr(self, "drawn", self.drawn + len(th)), (0, {}))[1])
+    H, F, G, W, S, lo, hi = _problem()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    assert part.stats["coverage_met"] is False
+    assert part.stats["refine_samples"] == refine._EMPTY_DRAWS
+    assert any("stopped: stalled" in str(w.message) for w in caught)
+
+
+def test_the_time_limit_stops_a_batch_midway(monkeypatch):
+    # A batch made slow on purpose (every sample gets a QP of 1 ms: ~8 s a batch) must not
+    # hold the time limit up: the refinement stops within about a second of it, mid-batch.
+    import time
+
+    import dipctl.mpqp.refine as refine
+
+    real = refine._step_active_set
+
+    def slow(point):
+        time.sleep(1e-3)
+        return real(point)
+
+    monkeypatch.setattr(refine, "_step_active_set", slow)
+    monkeypatch.setattr(refine, "_near_held", lambda fin, th, *a, **k: np.full(len(th), -1))
+    H, F, G, W, S, lo, hi = _problem()
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.9999,
+                          time_limit=0.5)
+    assert time.perf_counter() - t0 < 2.0
+    assert part.stats["coverage_met"] is False and part.n_regions == 2

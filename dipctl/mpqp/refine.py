@@ -29,6 +29,8 @@ _BATCH = 8192
 #: capped at _WINDOW_MAX): 3 misses in 30,000 for a target of 99.99 %.
 _WINDOW_MIN = 2000
 _WINDOW_MAX = 200_000
+#: Parameters drawn without a feasible one after which the search gives up.
+_EMPTY_DRAWS = 64 * _BATCH
 
 
 def _window(target):
@@ -82,7 +84,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     need = _window(target)
     size, allowed = _confirm_size(target)
     meas = _Measure(nrm, counter, pool, fin, state, _outer(state.get("boundary", ()), counter, n),
-                    tol)
+                    tol, None if time_limit is None else t0 + time_limit)
     history = []  # (feasible, misses, added) per search batch since the last confirmation
     trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
@@ -99,9 +101,13 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
         return None
 
     while stopped is None:
-        feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
-        misses = sum(len(xs) for xs in missed.values())
-        added = meas.seed(missed)
+        try:
+            feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+            misses = sum(len(xs) for xs in missed.values())
+            added = meas.seed(missed)
+        except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
+            stopped = "time_limit"
+            break
         history.append((feasible, misses, added))
         win_f = win_m = win_a = 0
         for f, m_, a in reversed(history):  # the running estimate: the last window of `need`
@@ -114,12 +120,18 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
             confirmations += 1
             f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
                                               limit_hit, trace, t0)
-            estimate = (f, m_, True)
+            if f:
+                estimate = (f, m_, True)
             if stopped is None:
-                meas.seed(missed)  # (its misses are spent: the next confirmation draws afresh)
+                try:
+                    meas.seed(missed)  # (its misses are spent: the next one draws afresh)
+                except _Stop:
+                    stopped = "time_limit"
                 history = []
         elif win_f >= need and win_m and not win_a:
             stopped = "stalled"
+        elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
+            stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
         if stopped is None:
             stopped = limit_hit()
     f, m_, confirmed = estimate
@@ -157,7 +169,10 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
     f = m_ = 0
     missed_all = {}
     while True:
-        feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        try:
+            feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        except _Stop:  # (the frozen partition's share so far is still an honest measurement)
+            return f, m_, missed_all, "time_limit"
         f += feasible
         m_ += sum(len(xs) for xs in missed.values())
         for mk, xs in missed.items():
@@ -189,11 +204,13 @@ _CONFIDENCE = 0.95
 def _lower_bound(feasible, misses):
     """The one-sided Clopper-Pearson lower bound, at ``_CONFIDENCE``, of the share covered
     when ``misses`` of ``feasible`` sampled feasible parameters were in no region."""
-    from scipy.stats import beta
+    # (the beta distribution's quantile; scipy.special, not scipy.stats: that import alone
+    # takes ~0.5 s, longer than a small build)
+    from scipy.special import betaincinv
 
     if misses >= feasible:
         return 0.0
-    return float(beta.ppf(1.0 - _CONFIDENCE, feasible - misses, misses + 1))
+    return float(betaincinv(feasible - misses, misses + 1, 1.0 - _CONFIDENCE))
 
 
 def _confirm_size(target):
@@ -208,13 +225,19 @@ def _confirm_size(target):
     return size, allowed
 
 
+class _Stop(Exception):
+    """The time limit passed inside a batch (raised by :meth:`_Measure.check`; :func:`_refine`
+    stops there, keeping the regions already added)."""
+
+
 class _Measure:
     """The measurement of sampled parameters against the partition being refined, and the
     seeding of regions from its misses; holds what batches share (the border, the reference
     points of :func:`_near_held`, the active sets' regions) and the counts for the stats."""
 
-    def __init__(self, nrm, counter, pool, fin, state, outer, tol):
+    def __init__(self, nrm, counter, pool, fin, state, outer, tol, deadline=None):
         self.nrm, self.counter, self.pool, self.fin, self.state = nrm, counter, pool, fin, state
+        self.deadline = deadline  # (time.perf_counter() seconds, or None)
         self.local_tol = tol * _LOCAL_TOL
         self.tried = set()  # candidates evaluated at the local tolerance
         self.B, self.b = outer
@@ -224,7 +247,14 @@ class _Measure:
         # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
         self.ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
         self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
-        self.drawn = self.qp_samples = self.added = self.neighbours_added = 0
+        self.drawn = self.feasible = self.qp_samples = self.added = self.neighbours_added = 0
+
+    def check(self):
+        """Raise :class:`_Stop` past the deadline: called for every result of a batch and
+        while one is awaited, so that a time limit stops the refinement within about a
+        second even in the middle of a batch's QPs or of a seed's step."""
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise _Stop
 
     def _remember(self, xs, ks):
         if xs:
@@ -248,7 +278,8 @@ class _Measure:
         ask = th[where < 0]
         self.qp_samples += len(ask)
         masks = []
-        for mask, lps, qps in self.pool.map(_step_active_set, ask):
+        for mask, lps, qps in self.pool.map(_step_active_set, ask, self.check):
+            self.check()
             self.counter.lps += lps
             self.counter.qps += qps
             masks.append(mask)
@@ -267,6 +298,7 @@ class _Measure:
                 new_x.append(x)
                 new_k.append(k)
         self._remember(new_x, new_k)
+        self.feasible += feasible
         return feasible, missed
 
     def seed(self, missed):
@@ -288,8 +320,9 @@ class _Measure:
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
             # (the step's regions are not stepped from: their facets' neighbours are not needed)
             task = functools.partial(_task, tol=tol, facets=step == 0)
-            for (mask, status, region, lps, qps), (_mk, x) in zip(self.pool.map(task, todo), todo,
-                                                                   strict=True):
+            for (mask, status, region, lps, qps), (_mk, x) in zip(
+                    self.pool.map(task, todo, self.check), todo, strict=True):
+                self.check()
                 self.counter.lps += lps
                 self.counter.qps += qps
                 self.state["candidates"] += 1
