@@ -44,6 +44,7 @@ bench: $(STAMP)  ## benchmarks (not in the tests): build vs PPOPT, online cost, 
 	$(BIN)/python benchmarks/peers.py
 	$(BIN)/python benchmarks/online.py
 	$(BIN)/python benchmarks/closed_loop.py
+	$(BIN)/python benchmarks/mpc_steps.py
 	$(BIN)/python benchmarks/complexity.py
 
 docs: $(STAMP)  ## the documentation site: site/index.html (mkdocs; fails on a broken reference)

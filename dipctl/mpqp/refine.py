@@ -335,6 +335,7 @@ class _Measure:
                 self.region_of[mask] = k
                 visited[mask] = _KEPT
                 added += 1
+                self.added += 1  # (counted at once: a time limit may stop the loop here)
                 self.neighbours_added += step
                 new_x += [x, cc] if step == 0 else [cc]
                 new_k += [k] * (2 if step == 0 else 1)
@@ -346,7 +347,6 @@ class _Measure:
             self.tried.update(nxt)
             todo = list(nxt.items())
         self._remember(new_x, new_k)
-        self.added += added
         return added
 
 
