@@ -66,7 +66,7 @@ def test_time_limit_stops_the_refinement_with_a_warning():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=1.0,
-                          time_limit=0.5)
+                          time_limit=2.0)  # (the limit now cuts batches: room for the first)
     assert part.stats["coverage_met"] is False
     assert part.n_regions == 3  # the sliver was found in the first batch
     msgs = [str(w.message) for w in caught if issubclass(w.category, AccuracyWarning)]
@@ -252,21 +252,25 @@ def test_a_confirmation_passes_only_on_few_enough_misses(misses, want):
 
 def test_a_lucky_search_is_not_reported_as_met(monkeypatch):
     # Break the search: it never adds a region, and its trigger fires after every batch. The
-    # walk's partition misses the sliver (5e-4 of the box), so every confirmation (100,000
-    # states for 99.99 %, of which ~50 fall in the sliver) must fail, and the build must stop
+    # walk's partition misses the sliver (~1e-3 of the box), so every confirmation (100,000
+    # states for 99.99 %, of which ~100 fall in the sliver) must fail, and the build must stop
     # at its time limit saying the target was not met, with the honest estimate.
     import dipctl.mpqp.refine as refine
 
     monkeypatch.setattr(refine, "_met", lambda history, target: True)
     monkeypatch.setattr(refine._Measure, "seed", lambda self, missed: 0)
-    H, F, G, W, S, lo, hi = _problem()
+    # (a sliver of w = 1.9e-3, radius 9.5e-4 < tol, holds ~1e-3 of the box: ~8 misses in
+    # every batch of 8,192, so even a one-batch estimate shows it, but for 1 in 2,500)
+    H, F, G, W, S, lo, hi = _problem(1.9e-3)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.9999,
                           time_limit=1.0)
     st = part.stats
     assert part.n_regions == 2 and st["coverage_met"] is False
-    assert st["coverage_confirmed"] is True and st["refine_confirmations"] >= 1
+    # (the estimate is the last confirmation's, or the search's window when the limit cut
+    # the next confirmation short before it measured anything)
+    assert st["refine_confirmations"] >= 1
     assert st["coverage_estimate"] < 0.9999  # the sliver's share shows
     assert st["coverage_lower"] < st["coverage_estimate"]
     assert any("coverage target 99.99 % was not met" in str(w.message) for w in caught)
