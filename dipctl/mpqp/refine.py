@@ -52,12 +52,11 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
       among a batch's misses is evaluated with the thinness threshold of the cover pass
       (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept, and the candidates across its
       facets are tried at a tenth of the walk's ``tol`` (:meth:`_Measure.seed`). Its running
-      share covered, over
-      the most recent batches holding :func:`_window` feasible parameters, only says when to
-      confirm (:func:`_met`): it is optimistic where it is read, because it is read after every
-      batch and the first lucky window stops it. On both-constraints-case1 with a 99.9 %
-      target it said 99.955 % where three independent samples of 40,000 states then found
-      99.889-99.899 %.
+      share covered, over the most recent batches holding :func:`_window` feasible
+      parameters, only says when to confirm (:func:`_met`): it is optimistic where it is read,
+      because it is read after every batch and the first lucky window stops it. On
+      both-constraints-case1 with a 99.9 % target it said 99.955 % where two independent
+      samples of 40,000 states then found 99.889 and 99.899 %.
     - the *confirmation* (:func:`_confirm`; fresh streams): the partition frozen, a fixed
       number of feasible parameters (:func:`_confirm_size`); the target is met when the
       one-sided 95 % Clopper-Pearson lower bound of the share covered reaches it. If it does
@@ -69,7 +68,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
 
     Returns a dict for the stats: ``coverage_target``, ``coverage_estimate`` and
     ``coverage_estimate_samples`` (the share covered and the feasible parameters behind it:
-    the last confirmation's if one ran, else the search's last window), ``coverage_lower``
+    the last measurement, a confirmation's or the search's window), ``coverage_lower``
     (its 95 % lower bound), ``coverage_confirmed`` (whether the estimate is a confirmation's),
     ``coverage_met``, ``refine_added`` (regions added), ``refine_neighbours_added`` (of them,
     those found by the step from a seeded region), ``refine_samples`` (parameters drawn),
