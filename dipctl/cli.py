@@ -866,6 +866,10 @@ def cache_info(key: Annotated[str, typer.Argument(help="Cache key, a unique pref
            # the build's own measure of the partition (its self-check; absent in older files)
            "coverage": stats.get("coverage"), "coverage_samples": stats.get("coverage_samples"),
            "check_failed": stats.get("check_failed"),
+           # with regions.coverage: the target, the confirmed share's 95 % lower bound, met?
+           "coverage_target": stats.get("coverage_target"),
+           "coverage_lower": stats.get("coverage_lower"),
+           "coverage_met": stats.get("coverage_met"),
            "file_bytes": path.stat().st_size if path.exists() else None,
            "provenance": prov}
     if as_json:

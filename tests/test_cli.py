@@ -216,6 +216,11 @@ def test_build_regions_reports_the_coverage_target_and_its_confirmation(tmp_path
     table = invoke("build-regions", path, "--cache-dir", tmp_path / "cache")
     assert table.exit_code == 0, table.output
     assert "99.9 %: met" in table.stdout and "frozen-partition" in table.stdout
+    info = invoke("cache", "info", d["key"], "--cache-dir", tmp_path / "cache", "--json")
+    assert info.exit_code == 0, info.output
+    i = strict_json(info.stdout)
+    assert (i["coverage_target"], i["coverage_lower"], i["coverage_met"]) == (
+        0.999, d["coverage_lower"], True)
 
 
 def test_build_regions_then_cache_hit_then_verify(tmp_path):
