@@ -146,6 +146,29 @@ def test_region_build_on_two_workers_equals_local(session, monkeypatch):
         assert local.stats[key] == remote.stats[key], key
 
 
+def test_coverage_refinement_on_two_workers_equals_local(session, monkeypatch):
+    """A coverage target's refinement (its sample batches, seeds, the step from each seeded
+    sliver and the confirmations) sent to the workers gives the local partition: two slivers
+    side by side below tol (z*(θ) = max(0, θ, 2θ - w, 3θ - 3w), w = 1e-3)."""
+    from dipctl.mpqp import solve_mpqp
+    from dipctl.mpqp.pool import _Pool
+
+    w = 1e-3
+    args = (np.array([[1.0]]), np.zeros((1, 1)), -np.ones((3, 1)), np.array([0.0, w, 3 * w]),
+            np.array([[-1.0], [-2.0], [-3.0]]), np.array([-1.0]), np.array([1.0]))
+    local = solve_mpqp(*args, tol=1e-3, workers=1, coverage=0.999)
+    monkeypatch.setattr(_Pool, "MIN_BATCH", 1)
+    remote = solve_mpqp(*args, tol=1e-3, coverage=0.999, executor=session)
+    assert local.n_regions == remote.n_regions == 4
+    assert local.stats["coverage_met"] and remote.stats["coverage_met"]
+    a, b = local.to_arrays(), remote.to_arrays()
+    for key in a:
+        if not key.startswith("stats"):
+            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    for key in ("refine_added", "refine_samples", "refine_confirmations", "coverage_estimate"):
+        assert local.stats[key] == remote.stats[key], key
+
+
 def _break_sweeps():
     from dipctl import sweep as module
 

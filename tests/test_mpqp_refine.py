@@ -318,6 +318,18 @@ def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
         assert _z(part, th) == pytest.approx(z, abs=1e-12)
 
 
+def test_two_slivers_seeded_together_are_each_added_once():
+    # Both slivers of the problem above are sampled in the first batch, and each lies across
+    # a facet of the other: the step must not add the one already seeded a second time.
+    w = W_SLIVER
+    H, F, G = np.array([[1.0]]), np.zeros((1, 1)), -np.ones((3, 1))
+    W, S = np.array([0.0, w, 3.0 * w]), np.array([[-1.0], [-2.0], [-3.0]])
+    part = solve_mpqp(H, F, G, W, S, np.array([-1.0]), np.array([1.0]), tol=1e-3, workers=1,
+                      coverage=0.999)
+    assert part.n_regions == 4 and part.stats["coverage_met"]
+    assert len({row.tobytes() for row in part.active}) == part.n_regions
+
+
 def test_a_feasible_set_of_no_volume_stops_the_search(monkeypatch):
     # Every sample measured infeasible (as on a feasible set of no volume): with no time limit
     # the search must still end, saying the target was not met, instead of drawing forever.

@@ -343,8 +343,10 @@ class _Measure:
                         for cm in cands:
                             if visited.get(cm) in (None, _THIN) and cm not in self.tried:
                                 nxt.setdefault(cm, pt)
-            self.tried.update(nxt)
-            todo = list(nxt.items())
+            # (a candidate seeded in this batch may also lie across another seed's facet: it
+            # is kept by now, and must not be added twice)
+            todo = [(mk, pt) for mk, pt in nxt.items() if visited.get(mk) != _KEPT]
+            self.tried.update(mk for mk, _ in todo)
         self._remember(new_x, new_k)
         return added
 
