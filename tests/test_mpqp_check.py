@@ -73,6 +73,27 @@ def test_a_well_posed_partition_checks_clean_and_a_broken_one_does_not():
     assert check_partition(nan)["check_failed"] == check_partition(nan)["check_points"]
 
 
+def test_a_region_repeated_is_counted():
+    # The engine keeps one region per active set; the check counts any repeat (here region 3
+    # appended again, as the refinement's step once did).
+    from dipctl.mpqp import Partition
+
+    part = dipctl.solve_mpqp(*_study_problem(dipctl.load_scenario("paper-case1")), tol=1e-9)
+    assert check_partition(part)["check_duplicates"] == 0
+    assert part.stats["check_duplicates"] == 0
+    d = part.to_arrays()
+    lo, hi = d["offsets"][3], d["offsets"][4]
+    d["A"] = np.vstack([d["A"], d["A"][lo:hi]])
+    d["b"] = np.concatenate([d["b"], d["b"][lo:hi]])
+    d["offsets"] = np.append(d["offsets"], d["offsets"][-1] + hi - lo)
+    for key in ("law_F", "law_g", "active", "chebyshev_centre", "chebyshev_radius", "bbox"):
+        d[key] = np.concatenate([d[key], d[key][3:4]])
+    d["n_regions"] += 1
+    twice = Partition.from_arrays(d)
+    assert twice.n_regions == part.n_regions + 1
+    assert check_partition(twice)["check_duplicates"] == 1
+
+
 def _study_problem(sc):
     p = dipctl.mpc_problem(sc)
     return p.H, p.F, p.G, p.W, p.S, p.lower, p.upper, p.c

@@ -140,6 +140,9 @@ def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHEC
     ``CHECK_INFEASIBLE`` are located); and its coverage: the share of the
     uniform parameters where the QP is feasible (:func:`_feasible`) that some region holds.
 
+    Also counts ``check_duplicates``: regions whose active set an earlier region already has
+    (the engine keeps one region per active set, so any is a bug; cheap, exact).
+
     Returns ``check_points``, ``check_failed`` (points where the law is not certified),
     ``check_worst`` (one such point, or None), ``coverage`` (None without feasible samples),
     ``coverage_samples``, ``check_seconds``."""
@@ -182,6 +185,7 @@ def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHEC
     return {
         "check_points": int(len(X)),
         "check_failed": len(failed),
+        "check_duplicates": int(part.n_regions - len({row.tobytes() for row in part.active})),
         "check_worst": None if not len(failed) else X[failed[0]].tolist(),
         "coverage": (float(in_u.sum()) / feasible) if feasible else None,
         "coverage_samples": int(samples),

@@ -332,6 +332,14 @@ def _solve(
             "after diagonal scaling). Rescale the decision variables so that H's eigenvalues "
             "are of one order, or regularise H less weakly; do not use this partition's law "
             "where stats['check_failed'] > 0 without checking it."), stacklevel=3)
+    if check.get("check_duplicates"):
+        import warnings
+
+        warnings.warn(AccuracyWarning(
+            f"solve_mpqp: {check['check_duplicates']} regions repeat another region's active "
+            "set (stats['check_duplicates']): an engine bug; the laws are the same, so the "
+            "partition is not wrong, only larger. Please report it with the problem."),
+            stacklevel=3)
     cov = check.get("coverage")
     if cov is not None and cov < COVERAGE_WARN:
         import warnings
