@@ -93,7 +93,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     def limit_hit():
         if progress is not None:
             progress(len(fin.r), 0, time.perf_counter() - t0)
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+        if meas.past_deadline():
             return "time_limit"
         if max_regions is not None and len(fin.r) > max_regions:
             return "max_regions"
@@ -104,33 +104,29 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
             feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
             misses = sum(len(xs) for xs in missed.values())
             added = meas.seed(missed)
+            history.append((feasible, misses, added))
+            win_f = win_m = win_a = 0
+            for f, m_, a in reversed(history):  # the running estimate: the last `need`
+                win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
+                if win_f >= need:
+                    break
+            estimate = (win_f, win_m, False)
+            trace.append(_trace_row(t0, estimate, fin))
+            if allowed >= 0 and _met(history, target):
+                confirmations += 1
+                f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
+                                                  limit_hit, trace, t0)
+                if f:
+                    estimate = (f, m_, True)
+                if stopped is None:
+                    history = []
+                    meas.seed(missed)  # (its misses are spent: the next one draws afresh)
+            elif win_f >= need and win_m and not win_a:
+                stopped = "stalled"
+            elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
+                stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
         except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
             stopped = "time_limit"
-            break
-        history.append((feasible, misses, added))
-        win_f = win_m = win_a = 0
-        for f, m_, a in reversed(history):  # the running estimate: the last window of `need`
-            win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
-            if win_f >= need:
-                break
-        estimate = (win_f, win_m, False)
-        trace.append(_trace_row(t0, estimate, fin))
-        if allowed >= 0 and _met(history, target):
-            confirmations += 1
-            f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
-                                              limit_hit, trace, t0)
-            if f:
-                estimate = (f, m_, True)
-            if stopped is None:
-                try:
-                    meas.seed(missed)  # (its misses are spent: the next one draws afresh)
-                except _Stop:
-                    stopped = "time_limit"
-                history = []
-        elif win_f >= need and win_m and not win_a:
-            stopped = "stalled"
-        elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
-            stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
         if stopped is None:
             stopped = limit_hit()
     f, m_, confirmed = estimate
@@ -248,11 +244,14 @@ class _Measure:
         self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
         self.drawn = self.feasible = self.qp_samples = self.added = self.neighbours_added = 0
 
+    def past_deadline(self):
+        return self.deadline is not None and time.perf_counter() > self.deadline
+
     def check(self):
         """Raise :class:`_Stop` past the deadline: called for every result of a batch and
         while one is awaited, so that a time limit stops the refinement within about a
         second even in the middle of a batch's QPs or of a seed's step."""
-        if self.deadline is not None and time.perf_counter() > self.deadline:
+        if self.past_deadline():
             raise _Stop
 
     def _remember(self, xs, ks):
@@ -314,7 +313,7 @@ class _Measure:
         (35 MB against 7.7 MB) for coverage per second. Returns the regions added."""
         visited = self.state["visited"]
         todo = [(mk, xs[0]) for mk, xs in missed.items() if visited.get(mk) != _KEPT]
-        added, new_x, new_k = 0, [], []
+        before, new_x, new_k = self.added, [], []
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
             # (the step's regions are not stepped from: their facets' neighbours are not needed)
@@ -333,11 +332,11 @@ class _Measure:
                 k = len(self.fin.acts) - 1
                 self.region_of[mask] = k
                 visited[mask] = _KEPT
-                added += 1
                 self.added += 1  # (counted at once: a time limit may stop the loop here)
                 self.neighbours_added += step
-                new_x += [x, cc] if step == 0 else [cc]
-                new_k += [k] * (2 if step == 0 else 1)
+                refs = [x, cc] if step == 0 else [cc]  # (a seed's sample holds it too)
+                new_x += refs
+                new_k += [k] * len(refs)
                 if step == 0:
                     for cands, pt, _dr, _reach, _q in facets:
                         for cm in cands:
@@ -348,7 +347,7 @@ class _Measure:
             todo = [(mk, pt) for mk, pt in nxt.items() if visited.get(mk) != _KEPT]
             self.tried.update(mk for mk, _ in todo)
         self._remember(new_x, new_k)
-        return added
+        return self.added - before
 
 
 #: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
