@@ -92,6 +92,8 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     sp = speed[hit_rays, rows_hit][:, None]
     ex_pt[rows_hit] = cc + tmin[hit_rays][:, None] * rays[hit_rays]
     ex_dir[rows_hit] = rays[hit_rays] / sp
+    moved = np.zeros(k, dtype=bool)  # rows whose exit is no longer the projection
+    moved[rows_hit] = True
     # A reach known now holds for the kept rows too (they are a subset of these): the ray's
     # first hit, and (few rows, below) a segment to an LP maximiser over the rows alive then.
     ex_reach = np.zeros(k)
@@ -117,6 +119,7 @@ def _minimal_rows(R, r, n, counter, rays, ball):
         if ok and rise > slack[i] > 0:
             ex_dir[i] = (x - cc) / rise
             ex_pt[i] = cc + slack[i] * ex_dir[i]
+            moved[i] = True
             if exact:
                 ex_reach[i] = rise - slack[i]
         return True
@@ -150,7 +153,7 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     Rm, rm = Rn[alive], rn[alive]
     # (the box's own rows have no neighbour to step to: their exits are never used)
     exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
-                           slack[alive], src[alive] >= 0)
+                           slack[alive], src[alive] >= 0, moved[alive])
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
@@ -179,14 +182,15 @@ def _pair_redundant(A, a, B, b, bb_c, bb_h):
     return out
 
 
-def _checked_exits(R, r, pt, dr, reach, cc, slack, which):
+def _checked_exits(R, r, pt, dr, reach, cc, slack, which, moved):
     """The kept rows' exits (point, direction, reach), those of ``which`` (k,) bool without a
     known ``reach`` (0) checked against the kept rows ``R θ̃ ≤ r`` (k, n): the point must lie
-    on its own row's plane and inside the others (to 1e-9), else the centre's projection along
-    the normal is tried; the reach is then computed, how far along the direction (in distance
-    to the facet) the step stays inside the others, 0 where neither point passes. (The LPs'
-    maximisers over a superset of the rows need not satisfy the rows kept, so their exits are
-    checked too.)"""
+    on its own row's plane and inside the others (to 1e-9), else, for the rows of ``moved``
+    (k,) bool (an exit from a ray or an LP; the others' already is the projection), the
+    centre's projection along the normal is tried; the reach is then computed, how far along
+    the direction (in distance to the facet) the step stays inside the others, 0 where neither
+    point passes. (The LPs' maximisers over a superset of the rows need not satisfy the rows
+    kept, so their exits are checked too.)"""
     k = len(r)
     fallback = np.zeros(k, dtype=bool)
     for attempt in range(2):
@@ -209,7 +213,7 @@ def _checked_exits(R, r, pt, dr, reach, cc, slack, which):
         onplane = np.abs(gap[own]) <= 1e-9
         ok = inside & onplane
         reach[rows[ok]] = np.maximum(t[ok].min(axis=1), 0.0)  # (the others stay 0)
-        fallback[rows[~ok]] = attempt == 0
+        fallback[rows[~ok & moved[rows]]] = attempt == 0
     return pt, dr, reach
 
 
