@@ -52,6 +52,13 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    points come free from the facet certificates (6). Every evaluation is an independent task:
    large rounds run in forked worker processes (``workers``), and the result does not depend
    on their number.
+   **Symmetry.** When the data are exactly symmetric (c = 0, lower = -upper, and the rows of
+   (G, W, S) a permutation of those of (-G, W, -S): every symmetric-bound MPC about an
+   equilibrium), z*(-θ) = -z*(θ), and the region of the mirrored active set is the mirror
+   image of the region, with law (F, -g). Only one candidate of each mirror pair is evaluated;
+   the other is decided as its image, exactly (negation is exact in floating point), in the
+   walk, the cover pass and the refinement alike (:mod:`dipctl.mpqp.symmetry`). On
+   both-constraints-case1 the walk then takes 19 s instead of 44 s, for the same regions.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
    contains, and restart the walk from any active set not seen yet (``stats["repairs"]``).
    **Coverage target** (``coverage``, optional): seeded batches of uniform parameters measure

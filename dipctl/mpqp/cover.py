@@ -50,3 +50,11 @@ def _cover(nrm, counter, state, fin, points, check=None):
         state["visited"][mask] = _KEPT
         state["cover_added"] += 1
         added.append((Rm, rm))
+        mirror = state["mirror"]
+        if mirror is not None and state["visited"].get(twin := mirror.mask(mask)) != _KEPT:
+            # (the mirror image too, so that the visited map stays symmetric)
+            act_r, Rm, rm, cc, rad, bbox, law, _facets = mirror.region(region)
+            fin.add(Rm, rm, act_r, bbox, cc, rad, law)
+            state["visited"][twin] = _KEPT
+            state["mirrored"] += 1
+            added.append((Rm, rm))

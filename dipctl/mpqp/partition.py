@@ -10,8 +10,10 @@ import numpy as np
 from dipctl import regions as _regions
 
 #: Version of the engine (part of the cache key the lead computes). 5: a coverage target is
-#: met only when confirmed on a fresh sample (a version-4 file's "met" may not hold).
-ENGINE_VERSION = "5"
+#: met only when confirmed on a fresh sample (a version-4 file's "met" may not hold). 6: a
+#: symmetric problem's regions come in exact mirror pairs (:mod:`dipctl.mpqp.symmetry`), so a
+#: build's partition differs from version 5's where a thinness verdict was borderline.
+ENGINE_VERSION = "6"
 
 
 class BuildLimitError(RuntimeError):
@@ -76,7 +78,8 @@ class Partition:
         examined), ``constraints_used`` (rows left after dropping the never-active ones),
         ``licq_failures``, ``thin`` (non-empty candidates thinner than tol), ``empty``,
         ``facet_steps`` (facets crossed by QPs), ``repairs``, ``workers``, ``build_seconds``,
-        and a few more.
+        ``mirrored`` (candidates decided as the mirror image of one evaluated, their regions
+        included: :mod:`dipctl.mpqp.symmetry`), and a few more.
     H, F, G, W, S, c : ndarray
         The problem, as given (for re-solving and verification).
     """

@@ -311,8 +311,9 @@ class _Measure:
         Each neighbour holds little (stepping across only the 2 or 4 facets nearest the
         sample gave 99.920 and 99.924 %), so the step costs regions and file size
         (35 MB against 7.7 MB) for coverage per second. Returns the regions added."""
-        visited = self.state["visited"]
-        todo = [(mk, xs[0]) for mk, xs in missed.items() if visited.get(mk) != _KEPT]
+        visited, mirror = self.state["visited"], self.state["mirror"]
+        todo = _one_of_each_pair(mirror, [(mk, xs[0]) for mk, xs in missed.items()
+                                          if visited.get(mk) != _KEPT])
         before, new_x, new_k = self.added, [], []
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
@@ -323,31 +324,56 @@ class _Measure:
                 self.check()
                 self.counter.lps += lps
                 self.counter.qps += qps
-                self.state["candidates"] += 1
-                if region is None:
-                    visited.setdefault(mask, status)
-                    continue
-                act_r, Rm, rm, cc, rad, bbox, law, facets = region
-                self.fin.add(Rm, rm, act_r, bbox, cc, rad, law)
-                k = len(self.fin.acts) - 1
-                self.region_of[mask] = k
-                visited[mask] = _KEPT
-                self.added += 1  # (counted at once: a time limit may stop the loop here)
-                self.neighbours_added += step
-                refs = [x, cc] if step == 0 else [cc]  # (a seed's sample holds it too)
-                new_x += refs
-                new_k += [k] * len(refs)
-                if step == 0:
-                    for cands, pt, _dr, _reach, _q in facets:
-                        for cm in cands:
-                            if visited.get(cm) in (None, _THIN) and cm not in self.tried:
-                                nxt.setdefault(cm, pt)
+                pairs = [(mask, region, x)]
+                if mirror is not None and (twin := mirror.mask(mask)) != mask:
+                    # (the mirror image has the same status; its region, the mirror region)
+                    pairs.append((twin, None if region is None else mirror.region(region), -x))
+                for image, (mk, reg, xk) in enumerate(pairs):
+                    self.state["candidates"] += 1
+                    if reg is None:
+                        visited.setdefault(mk, status)
+                        continue
+                    if visited.get(mk) == _KEPT:
+                        continue  # (a mirror image kept before)
+                    act_r, Rm, rm, cc, rad, bbox, law, facets = reg
+                    self.fin.add(Rm, rm, act_r, bbox, cc, rad, law)
+                    k = len(self.fin.acts) - 1
+                    self.region_of[mk] = k
+                    visited[mk] = _KEPT
+                    self.added += 1  # (counted at once: a time limit may stop the loop here)
+                    self.neighbours_added += step
+                    self.state["mirrored"] += image
+                    refs = [xk, cc] if step == 0 else [cc]  # (a seed's sample holds it too)
+                    new_x += refs
+                    new_k += [k] * len(refs)
+                    if step == 0:
+                        for cands, pt, _dr, _reach, _q in facets:
+                            for cm in cands:
+                                if visited.get(cm) in (None, _THIN) and cm not in self.tried:
+                                    nxt.setdefault(cm, pt)
             # (a candidate seeded in this batch may also lie across another seed's facet: it
             # is kept by now, and must not be added twice)
-            todo = [(mk, pt) for mk, pt in nxt.items() if visited.get(mk) != _KEPT]
+            todo = _one_of_each_pair(mirror, [(mk, pt) for mk, pt in nxt.items()
+                                              if visited.get(mk) != _KEPT])
             self.tried.update(mk for mk, _ in todo)
+            if mirror is not None:
+                self.tried.update(mirror.mask(mk) for mk, _ in todo)
         self._remember(new_x, new_k)
         return self.added - before
+
+
+def _one_of_each_pair(mirror, todo):
+    """``todo`` ([(mask, point), ...]) without the entries whose mirror image comes earlier in
+    it: that one is evaluated, and the other decided as its image (see :meth:`_Measure.seed`)."""
+    if mirror is None:
+        return todo
+    seen, out = set(), []
+    for mk, pt in todo:
+        if mirror.mask(mk) in seen:
+            continue
+        seen.add(mk)
+        out.append((mk, pt))
+    return out
 
 
 #: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.

@@ -21,6 +21,7 @@ from dipctl.mpqp.prune import _possible_rows, _restrict
 from dipctl.mpqp.refine import _refine
 from dipctl.mpqp.repair import _repair
 from dipctl.mpqp.start import _initial_active_set
+from dipctl.mpqp.symmetry import _mirror_of
 from dipctl.mpqp.walk import _TASK, _explore
 
 
@@ -46,6 +47,7 @@ def solve_mpqp(
     check_samples=1000,
     coverage=None,
     executor=None,
+    symmetry=True,
 ):
     r"""Explicit solution of a strictly convex multi-parametric QP over a parameter box.
 
@@ -107,6 +109,12 @@ def solve_mpqp(
     executor : None, "local", "dask", DaskExecutor, DaskSession or distributed.Client
         Where the exploration's large rounds run (:mod:`dipctl.executor`): the forked pool of
         ``workers`` (default), or Dask workers (``workers`` unused). The same partition.
+    symmetry : bool
+        Use the central symmetry z*(-θ) = -z*(θ) when the data have it exactly (c = 0,
+        lower = -upper, the rows of (G, W, S) a permutation of those of (-G, W, -S)): one
+        candidate of each mirror pair is evaluated and the other region is its exact mirror
+        image (:mod:`dipctl.mpqp.symmetry`). ``stats["mirrored"]`` counts the candidates so
+        decided (0 when the data are not symmetric); ``False`` evaluates every one.
 
     Returns
     -------
@@ -142,6 +150,7 @@ def solve_mpqp(
             coverage,
             executor,
             started,
+            symmetry,
         )
 
 
@@ -234,6 +243,7 @@ def _check(H, F, G, W, S, lower, upper, c):
 def _solve(
     H, F, G, W, S, lower, upper, c, tol, max_regions, time_limit, progress, repair_samples, seed,
     workers, cover=None, check_samples=1000, coverage=None, executor=None, started=None,
+    symmetry=True,
 ):
     t0 = time.perf_counter()
     t_limit = t0 if started is None else started  # (time_limit counts from here)
@@ -256,6 +266,8 @@ def _solve(
         "unresolved": 0,
         "cover_added": 0,
         "cover_missed": 0,
+        "mirrored": 0,
+        "mirror": None,
     }
     stats_extra = {"constraints": int(nrm.M.shape[0])}
     fin = _Finalised(n)
@@ -268,6 +280,8 @@ def _solve(
         stats_extra["rows_seconds"] = time.perf_counter() - t_rows
         if keep is not None:
             nrm = _restrict(nrm, keep)
+            if symmetry:
+                state["mirror"] = _mirror_of(nrm, G, W, S, c, lower, upper)
             act0, _ = _initial_active_set(nrm, counter)
             seeds = [] if act0 is None else [act0]
     t_explore = time.perf_counter()
@@ -315,6 +329,7 @@ def _solve(
         "unresolved": state["unresolved"],
         "cover_added": state["cover_added"],
         "cover_missed": state["cover_missed"],
+        "mirrored": state["mirrored"],
         "workers": workers_used,
         **stats_extra,
         **{k: v for k, v in check.items() if k != "check_worst"},

@@ -101,17 +101,23 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                 f"({len(fin.r)} found, {queued} candidates queued)"
             )
 
+    mirror = state.get("mirror")
     while frontier:
         nxt = {}  # candidate -> a point of its closure (the first one found)
         for mask, status, region, lps, qps in pool.map(_task, frontier,
                                                         lambda nxt=nxt: check_limits(len(nxt))):
             counter.lps += lps
             counter.qps += qps
-            state["candidates"] += 1
-            visited[mask] = status
-            state[_STATUS_NAME[status]] += 1
-            if region is not None:
-                act, Rm, rm, cc, rad, bbox, law, facets = region
+            if mask in visited:
+                continue  # (two seeds that mirror each other: the first decided both)
+            for image, (mk, reg) in enumerate(_with_mirror(mirror, mask, region, visited)):
+                state["candidates"] += 1
+                state["mirrored"] += image
+                visited[mk] = status
+                state[_STATUS_NAME[status]] += 1
+                if reg is None:
+                    continue
+                act, Rm, rm, cc, rad, bbox, law, facets = reg
                 fin.add(Rm, rm, act, bbox, cc, rad, law)
                 for cands, pt, dr, reach, q in facets:
                     if not cands:
@@ -123,7 +129,8 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                     for cm in cands:
                         if cm not in visited:
                             nxt.setdefault(cm, pt)
-                    deferred.append((cands, pt, dr, reach))
+                    if not image:  # (the mirror's facet is crossed as the mirror of this one)
+                        deferred.append((cands, pt, dr, reach))
             check_limits(len(nxt))
         # Facets whose candidates are all decided now: cross those without a kept neighbour.
         points, waiting = [], []
@@ -146,5 +153,29 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
             counter.qps += qps
             if mask is not None and mask not in visited:
                 nxt.setdefault(mask, th)
+                if mirror is not None:
+                    nxt.setdefault(mirror.mask(mask), -th)
             check_limits(len(nxt))
-        frontier = [(mk, nxt[mk]) for mk in sorted(nxt) if mk not in visited]
+        frontier = [(mk, nxt[mk]) for mk in sorted(nxt)
+                    if mk not in visited and not _mirror_first(mirror, mk, nxt)]
+
+
+def _with_mirror(mirror, mask, region, visited):
+    """The decided candidate (mask, region or None) and, when the problem is symmetric
+    (``mirror``, :class:`~dipctl.mpqp.symmetry._Mirror`), its mirror image if that is another
+    active set not decided yet: it has the same status, and its region is the mirror image."""
+    out = [(mask, region)]
+    if mirror is not None:
+        twin = mirror.mask(mask)
+        if twin != mask and twin not in visited:
+            out.append((twin, None if region is None else mirror.region(region)))
+    return out
+
+
+def _mirror_first(mirror, mask, queued):
+    """Whether ``mask``'s mirror image is queued too and goes first (the smaller mask): then
+    only that one is evaluated, and this one is decided as its image."""
+    if mirror is None:
+        return False
+    twin = mirror.mask(mask)
+    return twin < mask and twin in queued
