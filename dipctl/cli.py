@@ -430,6 +430,10 @@ def _build_doc(sc, res) -> dict:
         "coverage_met": part.stats.get("coverage_met"),
         "check_failed": part.stats.get("check_failed"),
         "cover_added": part.stats.get("cover_added"),
+        # candidate active sets decided as the exact mirror image of one evaluated (a
+        # centrally symmetric problem: dipctl.mpqp.symmetry), of all decided; 0 without it
+        "mirrored": part.stats.get("mirrored"),
+        "candidates": part.stats.get("candidates"),
         "active_sets": [{"active": a, "regions": n} for a, n in _active_set_counts(res)],
     }
 
@@ -446,6 +450,15 @@ def _target_rows(doc):
     return [("coverage target", f"{100 * doc['coverage_target']:g} %: {verdict} "
              f"({100 * est:.3f} %, 95 % lower bound {100 * (low or 0.0):.3f} %, on {kind} of "
              f"{doc['coverage_estimate_samples']} feasible states)")]
+
+
+def _symmetry_rows(doc):
+    """The symmetry's row of build-regions' table (none when it was not used, or for a
+    partition from a cache file of an engine that did not record it)."""
+    if not doc["mirrored"]:
+        return []
+    return [("mirror images (z(-x) = -z(x))",
+             f"{doc['mirrored']} of {doc['candidates']} active sets, no solve")]
 
 
 @app.command("build-regions")
@@ -484,6 +497,7 @@ def build_regions(
             ("terminal set facets", "—" if doc["terminal_facets"] is None
              else str(doc["terminal_facets"])),
             ("LPs / QPs solved", f"{doc['lps']} / {doc['qps']}"),
+            *_symmetry_rows(doc),
             ("build time (s)", fmt(doc["build_seconds"])),
             ("coverage of the feasible box (sampled)", "—" if doc["coverage"] is None
              else f"{100 * doc['coverage']:.2f} % of {doc['coverage_samples']} states"),

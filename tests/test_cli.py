@@ -486,3 +486,15 @@ def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):
     assert strict_json(out)["error"] == {"code": 1, "message": "interrupted"}
     assert "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_build_regions_reports_the_mirror_images(tmp_path):
+    # paper-case1 is centrally symmetric (|u| <= 12, a box centred on the upright): about half
+    # its active sets are decided as mirror images; cart-push (a constant disturbance) has none.
+    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path, "--json")
+    assert r.exit_code == 0, r.output
+    doc = strict_json(r.stdout)
+    assert 0 < doc["mirrored"] <= doc["candidates"] / 2
+    r = invoke("build-regions", "paper-case1", "--cache-dir", tmp_path)
+    assert r.exit_code == 0, r.output
+    assert f"{doc['mirrored']} of {doc['candidates']} active sets, no solve" in r.stdout

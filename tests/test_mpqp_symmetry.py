@@ -138,3 +138,19 @@ def test_a_broken_mirror_is_caught_by_the_self_check(monkeypatch):
     assert part.stats["mirrored"] > 0
     assert part.stats["check_failed"] > 0
     assert any(issubclass(w.category, AccuracyWarning) for w in caught)
+
+
+def test_the_symmetric_refinement_in_two_workers_equals_in_process(monkeypatch):
+    from dipctl.mpqp.pool import _Pool
+
+    prob = _hand()
+    one = solve_mpqp(*prob, tol=1e-3, workers=1, coverage=0.999)
+    monkeypatch.setattr(_Pool, "MIN_BATCH", 1)  # every round and batch to the workers
+    two = solve_mpqp(*prob, tol=1e-3, workers=2, coverage=0.999)
+    assert two.stats["workers"] == 2 and one.n_regions == two.n_regions == 5
+    a, b = one.to_arrays(), two.to_arrays()
+    for key in a:
+        if not key.startswith("stats"):
+            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    for key in ("mirrored", "candidates", "refine_added", "refine_samples"):
+        assert one.stats[key] == two.stats[key], key
