@@ -310,7 +310,11 @@ class _Measure:
         the step (6,582 regions) against 99.916 % without it (2,136): a third fewer misses.
         Each neighbour holds little (stepping across only the 2 or 4 facets nearest the
         sample gave 99.920 and 99.924 %), so the step costs regions and file size
-        (35 MB against 7.7 MB) for coverage per second. Returns the regions added."""
+        (35 MB against 7.7 MB) for coverage per second. On a symmetric problem
+        (``state["mirror"]``, :mod:`dipctl.mpqp.symmetry`) each candidate decided brings its
+        mirror image's verdict, and each region its mirror region, for no solve; of two
+        candidates that mirror each other only the first is evaluated. Returns the regions
+        added."""
         visited, mirror = self.state["visited"], self.state["mirror"]
         todo = _one_of_each_pair(mirror, [(mk, xs[0]) for mk, xs in missed.items()
                                           if visited.get(mk) != _KEPT])
@@ -330,6 +334,7 @@ class _Measure:
                     pairs.append((twin, None if region is None else mirror.region(region), -x))
                 for image, (mk, reg, xk) in enumerate(pairs):
                     self.state["candidates"] += 1
+                    self.state["mirrored"] += image
                     if reg is None:
                         visited.setdefault(mk, status)
                         continue
@@ -342,7 +347,6 @@ class _Measure:
                     visited[mk] = _KEPT
                     self.added += 1  # (counted at once: a time limit may stop the loop here)
                     self.neighbours_added += step
-                    self.state["mirrored"] += image
                     refs = [xk, cc] if step == 0 else [cc]  # (a seed's sample holds it too)
                     new_x += refs
                     new_k += [k] * len(refs)
