@@ -58,7 +58,7 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    image of the region, with law (F, -g). Only one candidate of each mirror pair is evaluated;
    the other is decided as its image, exactly (negation is exact in floating point), in the
    walk, the cover pass and the refinement alike (:mod:`dipctl.mpqp.symmetry`). On
-   both-constraints-case1 the walk then takes 19 s instead of 44 s, for the same regions.
+   both-constraints-case1 the walk then takes 16-19 s instead of 28-44 s, for the same regions.
 5. **Repair check.** Sample parameters (fixed seed), solve the QP at those that no region
    contains, and restart the walk from any active set not seen yet (``stats["repairs"]``).
    **Coverage target** (``coverage``, optional): seeded batches of uniform parameters measure
