@@ -381,8 +381,14 @@ def _one_of_each_pair(mirror, todo):
 
 
 #: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
+#: 12 rather than 4: on both-constraints-case1 with a 99.99 % target (the same partition either
+#: way) 1.12 million sampled parameters needed a QP instead of 1.49 million, 466 CPU s instead
+#: of 529, 382 s instead of 408. Nearly every sample that needs a QP lies in a region already
+#: (528,652 of 529,266 in a profiled run): the reference points are sparse against the thin
+#: regions in 6 dimensions, and more of them (their mirror images, -x, free on a symmetric
+#: problem) saved only 2.5 % of the QPs.
 _REF_MAX = 100_000
-_NEAREST = 4
+_NEAREST = 12
 #: A parameter beyond a border facet by more than this (scaled units) is infeasible with no QP;
 #: those closer get their QP (the facet rows are exact to rounding, ~1e-12).
 _OUTER_EPS = 1e-7
