@@ -119,3 +119,29 @@ def test_value_multipliers_and_active_set_match_the_qp():
     far = hi * 10
     assert np.isnan(part.value(far)) and np.isnan(part.multipliers(far)).all()
     assert not part.active_set(far).any()
+
+
+def test_on_a_large_partition_the_infeasible_samples_checked_are_capped_not_skipped(monkeypatch):
+    # A region widened to the whole box holds the infeasible parameters |θ| > 3a + w of
+    # min ½z² s.t. θ - a <= z <= θ + a, 2(θ - a) - w <= z <= 2(θ + a) + w. On the large-partition
+    # path (forced here) the check locates at least CHECK_INFEASIBLE_MIN of the infeasible
+    # samples however many rows there are, and those expose the region.
+    from dipctl.mpqp import Partition
+    from dipctl.mpqp import check as check_module
+
+    a, w = 0.25, 1e-3
+    G = np.array([[-1.0], [-1.0], [1.0], [1.0]])
+    W = np.array([a, 2 * a + w, a, 2 * a + w])
+    S = np.array([[-1.0], [-2.0], [1.0], [2.0]])
+    part = dipctl.solve_mpqp(np.eye(1), np.zeros((1, 1)), G, W, S, [-1.0], [1.0], tol=1e-9)
+    d = part.to_arrays()
+    d["A"] = np.vstack([[[1.0]], [[-1.0]], d["A"][d["offsets"][1]:]])
+    d["b"] = np.concatenate([[1.0, 1.0], d["b"][d["offsets"][1]:]])
+    d["offsets"] = np.concatenate([[0], d["offsets"][1:] - d["offsets"][1] + 2])
+    wide = Partition.from_arrays(d)
+    monkeypatch.setattr(check_module, "_LOCATE_ALL_ENTRIES", 0)  # the large-partition path
+    monkeypatch.setattr(check_module, "_INFEASIBLE_ROWS", 0)  # as if it had millions of rows
+    assert check_partition(wide)["check_failed"] >= 10  # (~25 infeasible samples located)
+    assert check_partition(part)["check_failed"] == 0
+    monkeypatch.setattr(check_module, "CHECK_INFEASIBLE_MIN", 0)  # none located: not caught
+    assert check_partition(wide)["check_failed"] == 0

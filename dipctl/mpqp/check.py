@@ -13,8 +13,13 @@ CHECK_RTOL = 1e-8
 #: A partition holding less than this share of the sampled feasible parameters warns.
 COVERAGE_WARN = 0.99
 #: Infeasible sampled parameters checked at most for a region that holds them (each costs a
-#: product with every row: ~2 ms on the 1,677-region partition).
+#: product with every row: ~2 ms on the 1,677-region partition), and, on larger partitions,
+#: as many as _INFEASIBLE_ROWS row products allow, but at least CHECK_INFEASIBLE_MIN: the
+#: check runs after a build stopped at its time limit, and with all 250 it took 3 s more on
+#: 8,231 regions and 8.6 s on 15,405 (both-constraints-case1 with a coverage target).
 CHECK_INFEASIBLE = 250
+CHECK_INFEASIBLE_MIN = 25
+_INFEASIBLE_ROWS = 60_000_000
 #: Partitions with at most this many (rows x samples) locate every sample at once.
 _LOCATE_ALL_ENTRIES = 20_000_000
 #: Chebyshev centres checked at most (chosen at random beyond that).
@@ -106,7 +111,8 @@ def _locate_by_active_set(part, U, feasible):
     it does not settle go through every row (~2 ms a point on 185,000 rows; the k-d tree of
     Partition.locate costs ~10 ms a point on sliver partitions, the look-up ~0.1 ms). Sets
     ``feasible`` (k,) where the QP is feasible; of the infeasible ones only the first
-    ``CHECK_INFEASIBLE`` are located (each costs a product with every row)."""
+    ``CHECK_INFEASIBLE`` (fewer on partitions of more than 240,000 rows, see
+    ``CHECK_INFEASIBLE_MIN``) are located (each costs a product with every row)."""
     from dipctl.qp import QPSolver
     from dipctl.regions import LOCATE_EPS
 
@@ -114,9 +120,11 @@ def _locate_by_active_set(part, U, feasible):
     by_active = {row.tobytes(): i for i, row in enumerate(part.active)}
     solver = QPSolver(part.H, part.F, part.c, part.G, part.W, part.S, backend="daqp")
     infeasible_checked = 0
+    infeasible_max = max(CHECK_INFEASIBLE_MIN,
+                         min(CHECK_INFEASIBLE, _INFEASIBLE_ROWS // max(1, len(part.b))))
     for k, x in enumerate(U):
         if not _feasible(part, x):
-            if infeasible_checked < CHECK_INFEASIBLE:
+            if infeasible_checked < infeasible_max:
                 idx[k] = _locate_one(part, x)
                 infeasible_checked += 1
             continue
