@@ -219,7 +219,7 @@ def test_the_confirmations_lower_bound_is_clopper_pearson():
     assert _lower_bound(30_000, 0) == pytest.approx(0.05 ** (1 / 30_000), rel=1e-12)
     assert _lower_bound(5, 5) == 0.0
     size, allowed = _confirm_size(0.999)
-    assert size == 10_000 and allowed == 4  # 9.15 / (1 - target) states carry 4 misses
+    assert size == 20_000 and allowed == 12  # 20 / (1 - target) states carry 12 misses
     assert _lower_bound(size, allowed) >= 0.999 > _lower_bound(size, allowed + 1)
     assert _confirm_size(1.0)[1] == -1  # a target of 100 % is never confirmed
 

@@ -187,10 +187,12 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
 #: the same 120 s, and covered the same).
 _LOCAL_TOL = 0.1
 
-#: Feasible parameters a confirmation measures: 10 / (1 - target) (a pass then allows 4
-#: misses, and a partition missing a third of what the target allows passes ~3 times in 4),
-#: at most _CONFIRM_MAX.
-_CONFIRM_SCALE = 10.0
+#: Feasible parameters a confirmation measures: 20 / (1 - target) (a pass then allows 12
+#: misses, 0.6 of what the target allows; a partition missing half of that passes ~4 times in
+#: 5), at most _CONFIRM_MAX. With 10 / (1 - target) (4 misses, 0.4 of the target's) the
+#: refinement of both-constraints-case1 to 99.99 % took 382 s and 11 confirmations, each
+#: failing by a few misses; with 20, 225 s and 2.
+_CONFIRM_SCALE = 20.0
 _CONFIRM_MAX = 2_000_000
 #: One-sided confidence of the confirmation's lower bound.
 _CONFIDENCE = 0.95
