@@ -20,6 +20,7 @@ import numpy as np
 
 from dipctl.mpqp.candidate import _KEPT, _THIN
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
+from dipctl.mpqp.symmetry import _one_of_each_pair
 from dipctl.mpqp.walk import _step_active_set, _task
 
 #: Uniform parameters per batch (each costs one QP, ~20-50 µs; a batch is measured, then seeds).
@@ -366,20 +367,6 @@ class _Measure:
                 self.tried.update(mirror.mask(mk) for mk, _ in todo)
         self._remember(new_x, new_k)
         return self.added - before
-
-
-def _one_of_each_pair(mirror, todo):
-    """``todo`` ([(mask, point), ...]) without the entries whose mirror image comes earlier in
-    it: that one is evaluated, and the other decided as its image (see :meth:`_Measure.seed`)."""
-    if mirror is None:
-        return todo
-    seen, out = set(), []
-    for mk, pt in todo:
-        if mirror.mask(mk) in seen:
-            continue
-        seen.add(mk)
-        out.append((mk, pt))
-    return out
 
 
 #: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.

@@ -50,6 +50,21 @@ class _Mirror:
                 np.stack([-bbox[1], -bbox[0]]), (law_F, -law_g), mirrored)
 
 
+def _one_of_each_pair(mirror, todo):
+    """``todo`` ([(mask, point), ...]) without the entries whose mirror image comes earlier in
+    it (all of it when ``mirror`` is None): that one is evaluated, and the other is decided as
+    its image (the walk's rounds, sorted by mask, and the refinement's seeds)."""
+    if mirror is None:
+        return todo
+    seen, out = set(), []
+    for mk, pt in todo:
+        if mirror.mask(mk) in seen:
+            continue
+        seen.add(mk)
+        out.append((mk, pt))
+    return out
+
+
 def _mirror_of(nrm, G, W, S, c, lower, upper):
     """The problem's :class:`_Mirror`, or None when its data are not exactly symmetric.
 

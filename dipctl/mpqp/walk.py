@@ -16,6 +16,7 @@ from dipctl.mpqp.law import _affine_law
 from dipctl.mpqp.lp import _Counter
 from dipctl.mpqp.partition import BuildLimitError
 from dipctl.mpqp.start import _qp_active_set
+from dipctl.mpqp.symmetry import _one_of_each_pair
 
 
 def _step_active_set(point):
@@ -156,8 +157,9 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                 if mirror is not None:
                     nxt.setdefault(mirror.mask(mask), -th)
             check_limits(len(nxt))
-        frontier = [(mk, nxt[mk]) for mk in sorted(nxt)
-                    if mk not in visited and not _mirror_first(mirror, mk, nxt)]
+        # (of two candidates that mirror each other, the smaller mask is evaluated)
+        frontier = _one_of_each_pair(mirror, [(mk, nxt[mk]) for mk in sorted(nxt)
+                                              if mk not in visited])
 
 
 def _with_mirror(mirror, mask, region, visited):
@@ -170,12 +172,3 @@ def _with_mirror(mirror, mask, region, visited):
         if twin != mask and twin not in visited:
             out.append((twin, None if region is None else mirror.region(region)))
     return out
-
-
-def _mirror_first(mirror, mask, queued):
-    """Whether ``mask``'s mirror image is queued too and goes first (the smaller mask): then
-    only that one is evaluated, and this one is decided as its image."""
-    if mirror is None:
-        return False
-    twin = mirror.mask(mask)
-    return twin < mask and twin in queued
