@@ -49,3 +49,14 @@ def scenario_text(changes: dict, base="paper-case1") -> str:
             node = node[key]
         node[last] = value
     return yaml.safe_dump(data, sort_keys=False)
+
+
+def assert_same_partition(a, b):
+    """Two partitions' arrays (``Partition.to_arrays``: regions, laws, active sets, the problem)
+    equal bit for bit, the build statistics left out; returns how many arrays were compared."""
+    da, db = a.to_arrays(), b.to_arrays()
+    assert da.keys() == db.keys()
+    keys = [k for k in da if not k.startswith("stats")]
+    for key in keys:
+        assert np.array_equal(np.asarray(da[key]), np.asarray(db[key])), key
+    return len(keys)

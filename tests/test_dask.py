@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cases import assert_same_partition
 from typer.testing import CliRunner
 
 pytest.importorskip("distributed")  # in the dev extra: CI runs these
@@ -136,12 +137,8 @@ def test_region_build_on_two_workers_equals_local(session, monkeypatch):
     monkeypatch.setattr(_Pool, "MIN_BATCH", 1)
     remote = solve_mpqp(*args, executor=session)
     assert remote.stats["workers"] == 2 and local.stats["workers"] == 1
-    a, b = local.to_arrays(), remote.to_arrays()
-    assert a.keys() == b.keys()
-    for key in a:  # the regions, laws and active sets (the statistics: below, without times)
-        if not key.startswith("stats"):
-            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
-    assert sum(not k.startswith("stats") for k in a) >= 5
+    # the regions, laws and active sets (the statistics: below, without times)
+    assert assert_same_partition(local, remote) >= 5
     for key in ("lps", "qps", "candidates", "facet_steps", "repairs"):
         assert local.stats[key] == remote.stats[key], key
 
@@ -161,10 +158,7 @@ def test_coverage_refinement_on_two_workers_equals_local(session, monkeypatch):
     remote = solve_mpqp(*args, tol=1e-3, coverage=0.999, executor=session)
     assert local.n_regions == remote.n_regions == 4
     assert local.stats["coverage_met"] and remote.stats["coverage_met"]
-    a, b = local.to_arrays(), remote.to_arrays()
-    for key in a:
-        if not key.startswith("stats"):
-            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    assert_same_partition(local, remote)
     for key in ("refine_added", "refine_samples", "refine_confirmations", "coverage_estimate"):
         assert local.stats[key] == remote.stats[key], key
 

@@ -15,6 +15,7 @@ import warnings
 
 import numpy as np
 import pytest
+from cases import assert_same_partition
 
 from dipctl.mpqp import AccuracyWarning, solve_mpqp
 from dipctl.mpqp import symmetry as symmetry_module
@@ -148,9 +149,6 @@ def test_the_symmetric_refinement_in_two_workers_equals_in_process(monkeypatch):
     monkeypatch.setattr(_Pool, "MIN_BATCH", 1)  # every round and batch to the workers
     two = solve_mpqp(*prob, tol=1e-3, workers=2, coverage=0.999)
     assert two.stats["workers"] == 2 and one.n_regions == two.n_regions == 5
-    a, b = one.to_arrays(), two.to_arrays()
-    for key in a:
-        if not key.startswith("stats"):
-            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    assert_same_partition(one, two)
     for key in ("mirrored", "candidates", "refine_added", "refine_samples"):
         assert one.stats[key] == two.stats[key], key
