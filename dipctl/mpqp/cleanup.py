@@ -6,7 +6,7 @@ from __future__ import annotations
 import daqp
 import numpy as np
 
-from dipctl.mpqp.lp import _EYE2, _ZEROS2, _lp_bounds, _lp_min, _refine_radius
+from dipctl.mpqp.lp import _EYE2, _ZEROS2, _lp_bounds, _refine_radius, _RowsLP
 from dipctl.mpqp.tolerances import _DAQP_PRIMAL_TOL, _REDUNDANCY_SLOP
 
 #: Rays per parameter dimension shot from each kept region's Chebyshev centre (facet certificates;
@@ -22,7 +22,7 @@ _PAIR_COS = 0.8
 _MINUS_ONES = {m: np.full(m, -1, dtype=np.int64) for m in range(2, 128, 2)}
 
 
-def _minimal_rows(R, r, n, counter, rays, ball):
+def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
     """Rows of {θ̃ : R θ̃ ≤ r, -1 ≤ θ̃ ≤ 1} (unit rows) without the redundant ones, Chebyshev
     ball and bounding box.
 
@@ -55,7 +55,8 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     other rows (0 when unknown: then the point is the centre's projection on the plane). They
     come free with the certificates, the ray that hit the facet first or the segment from the
     centre towards an LP's maximiser, and are checked against the kept rows
-    (:func:`_checked_exits`).
+    (:func:`_checked_exits`); None if not ``exits`` (a region whose facets are not crossed:
+    the check is ~10 % of the clean-up).
     """
     need = r - np.abs(R).sum(axis=1) < 0
     Rn = np.concatenate([R[need], _BOX_ROWS[n]])
@@ -105,14 +106,14 @@ def _minimal_rows(R, r, n, counter, rays, ball):
     loose = Rn @ bb_c + np.abs(Rn) @ bb_h <= rn - _REDUNDANCY_SLOP
     alive &= facet | ~loose
 
-    def keeps(i, Rlp, rlp, exact):
-        """Whether row i stays: max R_i θ̃ over the rows ``Rlp θ̃ ≤ rlp`` (a superset of the
-        polytope: the other rows, or fewer) by one LP. The LP can be off by a few 1e-7 on thin
-        slabs, so a row is dropped only when the maximum is below r_i - _REDUNDANCY_SLOP: a
-        slightly redundant row may stay (harmless), a facet is never dropped. A kept row's exit
-        heads for the maximiser; its reach is known now when ``Rlp`` holds every row alive
-        (``exact``), else it is checked at the end."""
-        x, ok = _lp_min(Rlp, rlp, -Rn[i], n, counter)
+    def keeps(i, lp, exact):
+        """Whether row i stays: max R_i θ̃ over the rows of ``lp`` (a :class:`_RowsLP`; a
+        superset of the polytope: the other rows, or fewer) by one LP. The LP can be off by a
+        few 1e-7 on thin slabs, so a row is dropped only when the maximum is below
+        r_i - _REDUNDANCY_SLOP: a slightly redundant row may stay (harmless), a facet is never
+        dropped. A kept row's exit heads for the maximiser; its reach is known now when the
+        LP's rows are every row alive (``exact``), else it is checked at the end."""
+        x, ok = lp.minimise(-Rn[i])
         if ok and Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP:
             return False
         rise = Rn[i] @ (x - cc)
@@ -130,7 +131,7 @@ def _minimal_rows(R, r, n, counter, rays, ball):
         # row leaves the later tests too. minrep and the pair test would cost more than this.
         for i in np.flatnonzero(undecided):
             alive[i] = False
-            alive[i] = keeps(i, Rn[alive], rn[alive], True)
+            alive[i] = keeps(i, _RowsLP(Rn[alive], rn[alive], n, counter), True)
     elif undecided.any():
         # daqp's minrep (one least-distance solve per row, in C: ~10 µs a row against ~90 µs
         # for an LP through Python) names the rows whose plane meets the polytope: those are
@@ -145,15 +146,20 @@ def _minimal_rows(R, r, n, counter, rays, ball):
         alive[undecided] = False
         undecided[undecided] = ~_pair_redundant(Rn[undecided], rn[undecided], Rn[ref], rn[ref],
                                                 bb_c, bb_h)
-        Rr, rr = Rn[ref], rn[ref]
+        # (one LP workspace for all of them: its rows are the same, and each solve starts
+        # from the last one's active set: ~45 µs an LP instead of ~160 µs)
+        lp = _RowsLP(Rn[ref], rn[ref], n, counter, warm=True)
         for i in np.flatnonzero(undecided):
-            alive[i] = keeps(i, Rr, rr, False)
+            alive[i] = keeps(i, lp, False)
     alive[k - 2 * n : k - n] = bbox[1] >= 1.0 - _REDUNDANCY_SLOP
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
     # (the box's own rows have no neighbour to step to: their exits are never used)
-    exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
-                           slack[alive], src[alive] >= 0, moved[alive])
+    if exits:
+        exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
+                               slack[alive], src[alive] >= 0, moved[alive])
+    else:
+        exits = None
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds

@@ -167,5 +167,44 @@ def _lp_min(R, r, f, n, counter):
     return x, flag == 1
 
 
+class _RowsLP:
+    """min f·θ̃ over {R θ̃ ≤ r} (bounded; unit rows; R (k, n), r (k,)) for several costs f, by
+    daqp's proximal LP mode (:meth:`minimise`).
+
+    ``warm``: one daqp workspace (``daqp.Model``) for all the costs, each solve starting from
+    the active set the last one ended with (the same rows, only the cost changes): on the
+    redundancy LPs of both-constraints-case1 (~130 rows, ~35 costs a region) ~45 µs an LP
+    instead of ~160 µs, the optimum the same to the LP's accuracy (measured against HiGHS:
+    both stop up to ~2e-6 short on thin slabs). Without it each cost is solved from scratch
+    (``daqp.solve``), as :func:`_lp_min`."""
+
+    def __init__(self, R, r, n, counter, warm=False):
+        self.R, self.r, self.n, self.counter = R, r, n, counter
+        self.model = None
+        if warm:
+            low, sense = _lp_bounds(len(r))
+            self.model = daqp.Model()
+            self.model.settings = {"eps_prox": 1e-2, "primal_tol": _DAQP_PRIMAL_TOL}
+            self.first = True
+            # (its own copies: the workspace keeps them, and the shared buffers are reused)
+            self.setup = (R, r, low.copy(), sense.copy())
+
+    def minimise(self, f):
+        """(x (n,), ok): the minimiser of f·θ̃ (a copy) and whether daqp reports an optimum."""
+        if self.model is None:
+            return _lp_min(self.R, self.r, f, self.n, self.counter)
+        self.counter.lps += 1
+        if self.first:
+            R, r, low, sense = self.setup
+            self.model.setup(_ZEROS2[self.n], f, R, r, low, sense)
+            self.first = False
+        else:
+            self.model.update(f=f)
+        x, _, flag, _ = self.model.solve()
+        if flag != 1:  # (from scratch, as without the workspace, before the row is kept)
+            return _lp_min(self.R, self.r, f, self.n, self.counter)
+        return np.array(x), True
+
+
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
 _EYE2 = {n: np.eye(n) for n in range(1, 64)}

@@ -55,10 +55,14 @@ def _task(item, tol=None, facets=True):
     if status == _KEPT:
         act, Kinv, R, r, ids, ball = data
         n = nrm.E.shape[1]
-        Rm, rm, src, cc, rad, bbox, (pt, dr, reach) = _minimal_rows(R, r, n, counter, rays, ball)
+        Rm, rm, src, cc, rad, bbox, exits = _minimal_rows(R, r, n, counter, rays, ball,
+                                                         exits=facets)
         law = _affine_law(*_TASK["qp"], nrm.rows[act])
-        out = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q], q)
-               for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0] if facets else []
+        out = []
+        if facets:
+            pt, dr, reach = exits
+            out = [(_neighbours(nrm, act, mask, int(ids[src[q]]), Kinv), pt[q], dr[q], reach[q],
+                    q) for q in np.flatnonzero(src >= 0) if ids[src[q]] >= 0]
         region = (act, Rm, rm, cc, rad, bbox, law, out)
     return mask, status, region, counter.lps, counter.qps
 
