@@ -189,7 +189,7 @@ def test_near_held_finds_only_regions_that_hold_the_point():
     # given the region of one of its nearest reference points only if that region holds it.
     from types import SimpleNamespace
 
-    from dipctl.mpqp.refine import _held, _near_held
+    from dipctl.mpqp.nearest import _held, _near_held
 
     R = [np.array([[1.0, 0.0]]), np.array([[-1.0, 0.0]])]
     r = [np.array([0.0]), np.array([-0.1])]

@@ -7,20 +7,44 @@ import numpy as np
 
 
 class _Finalised:
-    """Kept regions after clean-up, accumulated in discovery order (scaled coordinates)."""
+    """Kept regions after clean-up, accumulated in discovery order (scaled coordinates).
+
+    All regions' rows live in one buffer (grown by half when full): ``R[k]``, ``r[k]`` are
+    views of it, so stacking them (:meth:`stacked`: the refinement's compiled point test on
+    every batch, the partition's arrays) is free and the rows are held once."""
 
     def __init__(self, n):
         self.n = n
         self.R, self.r, self.acts, self.bbox, self.cheb = [], [], [], [], []
         self.laws = []
+        self._A = np.empty((1024, n))
+        self._b = np.empty(1024)
+        self._offs = [0]
 
     def add(self, R, r, act, bbox, centre, radius, law):
-        self.R.append(R)
-        self.r.append(r)
+        at, m = self._offs[-1], len(r)
+        if at + m > len(self._b):
+            self._grow(at + m)
+        self._A[at : at + m] = R
+        self._b[at : at + m] = r
+        self._offs.append(at + m)
+        self.R.append(self._A[at : at + m])
+        self.r.append(self._b[at : at + m])
         self.acts.append(act)
         self.bbox.append(bbox)
         self.cheb.append((centre, radius))
         self.laws.append(law)
+
+    def _grow(self, rows):
+        used = self._offs[-1]
+        size = max(rows, len(self._b) + len(self._b) // 2)
+        A, b = np.empty((size, self.n)), np.empty(size)
+        A[:used], b[:used] = self._A[:used], self._b[:used]
+        self._A, self._b = A, b
+        # (the views move to the new buffer, so that the old one is freed)
+        pairs = list(zip(self._offs[:-1], self._offs[1:], strict=True))
+        self.R = [A[i:j] for i, j in pairs]
+        self.r = [b[i:j] for i, j in pairs]
 
     def uncovered(self, samples, tol):
         """Indices of the samples (m, n) outside every region by more than tol (the rule of
@@ -36,11 +60,10 @@ class _Finalised:
         return np.sort(left)
 
     def stacked(self):
-        offs = np.zeros(len(self.r) + 1, dtype=np.int64)
-        offs[1:] = np.cumsum([len(x) for x in self.r])
-        if not self.r:
-            return np.zeros((0, self.n)), np.zeros(0), offs
-        return np.vstack(self.R), np.concatenate(self.r), offs
+        """(A (rows, n), b (rows,), offsets (regions + 1,) int64): every region's rows, views of
+        the buffer (region k's are ``A[offsets[k]:offsets[k + 1]]``)."""
+        offs = np.asarray(self._offs, dtype=np.int64)
+        return self._A[: offs[-1]], self._b[: offs[-1]], offs
 
     def partition(self, nrm, H, F, G, W, S, c, lower, upper, tol):
         n = self.n

@@ -1,7 +1,7 @@
 """Compiled (numba) kernels for the per-candidate work of the walk: LICQ of an active set with
 the inverse of M_A M_Aᵀ (:func:`_licq_inverse`), its critical region's rows
 (:func:`_region_values`, then :func:`_scaled_rows`) and the LICQ test of one more row
-(:func:`_extension_pivot`).
+(:func:`_extension_pivot`); and the refinement's point test (:func:`_held_among`).
 
 Why: formed with numpy, a candidate's rows cost ~100-175 µs on the 304-row both-constraints
 problem, almost all of it the overhead of ~25 numpy calls on small arrays (~27 µs here); the
@@ -193,3 +193,40 @@ def _extension_pivot(MM, act, j, Kinv):
             w += MM[act[i], j] * Kinv[i, c]
         s += MM[act[c], j] * w
     return 1.0 - s
+
+
+@numba.njit(cache=True)
+def _held_among(th, nn, ref_k, A, b, offs, eps, out):
+    """The refinement's point test (:func:`dipctl.mpqp.nearest._near_held`): ``out[i]`` = the
+    first region ``ref_k[nn[i, j]]`` (j = 0, 1, ...) whose rows ``A[offs[k]:offs[k + 1]] θ̃ ≤
+    b[...] + eps`` hold at ``th[i]``, left as it is (-1) where none does. A region met twice
+    among a parameter's references is tested once. Shapes: th (q, n), nn (q, k), ref_k (p,),
+    A (rows, n), b (rows,), offs (regions + 1,), out (q,) int64. (Plain sums, not numpy's
+    products: the answers are the same but at a parameter within rounding of ``eps``.)"""
+    q, kk = nn.shape
+    n = th.shape[1]
+    tried = np.empty(kk, np.int64)
+    for i in range(q):
+        nt = 0
+        for j in range(kk):
+            reg = ref_k[nn[i, j]]
+            seen = False
+            for t in range(nt):
+                if tried[t] == reg:
+                    seen = True
+                    break
+            if seen:
+                continue
+            tried[nt] = reg
+            nt += 1
+            inside = True
+            for row in range(offs[reg], offs[reg + 1]):
+                s = 0.0
+                for c in range(n):
+                    s += A[row, c] * th[i, c]
+                if s > b[row] + eps:
+                    inside = False
+                    break
+            if inside:
+                out[i] = reg
+                break

@@ -20,6 +20,7 @@ import numpy as np
 
 from dipctl.mpqp.candidate import _KEPT, _THIN
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
+from dipctl.mpqp.nearest import _REF_MAX, _held, _held_by, _near_held
 from dipctl.mpqp.symmetry import _one_of_each_pair
 from dipctl.mpqp.walk import _step_active_set, _task
 
@@ -275,7 +276,7 @@ class _Measure:
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
         th = th[np.all(th @ self.B.T <= self.b + _OUTER_EPS, axis=1)]
         # Most samples lie in the region of a sample seen before nearby: tested first (no QP).
-        where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS)
+        where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
         ask = th[where < 0]
         self.qp_samples += len(ask)
         masks = []
@@ -286,18 +287,22 @@ class _Measure:
             masks.append(mask)
         feasible = int(np.sum(where >= 0))
         missed = {}
-        new_x, new_k = [], []
-        bb = np.asarray(fin.bbox).reshape(-1, 2, th.shape[1])
-        for x, mask in zip(ask, masks, strict=True):
-            if mask is None:
-                continue
-            feasible += 1
-            k = _held(fin, bb, self.region_of.get(mask), x, LOCATE_EPS)
+        # A feasible one is tested against the region of its active set first (all at once),
+        # and only if that does not hold it against every region whose bounding box does.
+        feas = [i for i, mask in enumerate(masks) if mask is not None]
+        xs = ask[feas]
+        got = _held_by(fin, xs, np.array([self.region_of.get(masks[i], -1) for i in feas],
+                                         dtype=np.int64), LOCATE_EPS, compiled=True)
+        lost = np.flatnonzero(got < 0)
+        if len(lost):
+            bb = np.asarray(fin.bbox).reshape(-1, 2, th.shape[1])
+            for j in lost:
+                got[j] = _held(fin, bb, None, xs[j], LOCATE_EPS)
+        feasible += len(feas)
+        for i, x, k in zip(feas, xs, got, strict=True):
             if k < 0:
-                missed.setdefault(mask, []).append(x)
-            else:
-                new_x.append(x)
-                new_k.append(k)
+                missed.setdefault(masks[i], []).append(x)
+        new_x, new_k = list(xs[got >= 0]), list(got[got >= 0])
         self._remember(new_x, new_k)
         self.feasible += feasible
         return feasible, missed
@@ -369,15 +374,6 @@ class _Measure:
         return self.added - before
 
 
-#: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
-#: 12 rather than 4: on both-constraints-case1 with a 99.99 % target (the same partition either
-#: way) 1.12 million sampled parameters needed a QP instead of 1.49 million, 466 CPU s instead
-#: of 529, 382 s instead of 408. Nearly every sample that needs a QP lies in a region already
-#: (528,652 of 529,266 in a profiled run): the reference points are sparse against the thin
-#: regions in 6 dimensions, and more of them (their mirror images, -x, free on a symmetric
-#: problem) saved only 2.5 % of the QPs.
-_REF_MAX = 100_000
-_NEAREST = 12
 #: A parameter beyond a border facet by more than this (scaled units) is infeasible with no QP;
 #: those closer get their QP (the facet rows are exact to rounding, ~1e-12).
 _OUTER_EPS = 1e-7
@@ -428,42 +424,3 @@ def _met(history, target):
         if f_sum >= _WINDOW_MAX:
             return False
     return False
-
-
-def _held(fin, bb, k, x, eps):
-    """The region of ``fin`` that holds the scaled parameter ``x``: region ``k`` if it does,
-    else any region whose bounding box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
-    if k is not None and np.all(fin.R[k] @ x <= fin.r[k] + eps):
-        return k
-    for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
-        if j != k and np.all(fin.R[j] @ x <= fin.r[j] + eps):
-            return int(j)
-    return -1
-
-
-def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST):
-    """For each scaled parameter of ``th`` (q, n), the region of ``fin`` that holds it among
-    the regions of its ``k`` nearest reference points (``ref_x`` (p, n), held by regions
-    ``ref_k`` (p,)), or -1: a strict test of that region's rows, the same as :func:`_held`'s,
-    so a parameter found here is covered (and feasible) with no QP. The regions are large
-    against the samples' spacing: with the cart bound on 20 steps and a 99.99 % target, 9,242
-    of the 49,152 sampled parameters needed a QP (scipy's k-d tree; rebuilt each batch)."""
-    from scipy.spatial import cKDTree
-
-    out = np.full(len(th), -1, dtype=np.int64)
-    if not len(ref_x) or not len(th):
-        return out
-    k = min(k, len(ref_x))
-    _, nn = cKDTree(ref_x).query(th, k=k)
-    nn = np.asarray(nn).reshape(len(th), k)
-    for j in range(k):
-        todo = np.flatnonzero(out < 0)
-        if not len(todo):
-            break
-        cand = ref_k[nn[todo, j]]
-        order = np.argsort(cand, kind="stable")
-        regs, starts = np.unique(cand[order], return_index=True)
-        for reg, at in zip(regs, np.split(todo[order], starts[1:]), strict=True):
-            inside = np.all(th[at] @ fin.R[reg].T <= fin.r[reg] + eps, axis=1)
-            out[at[inside]] = reg
-    return out

@@ -1,0 +1,103 @@
+"""The refinement's point test (:mod:`dipctl.mpqp.refine`): which region of the growing
+partition holds each sampled parameter, tried among the regions of its nearest reference
+points (:func:`_near_held`), or among those whose bounding box holds it (:func:`_held`).
+
+Both tests are strict (a region's own rows, within ``eps``), so a parameter given a region here
+is covered and feasible with no QP; one given none gets its QP.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Reference points kept for :func:`_near_held` (the newest), and how many nearest are tried.
+#: Nearly every sample that needs a QP lies in a region already (528,652 of 529,266 in a
+#: profiled run): the reference points are sparse against the thin regions in 6 dimensions.
+#: More nearest ones find more (on both-constraints-case1 at 8,000 regions: 48 % of a batch
+#: with 12, 69 % with 32, 75 % with 48, 79 % with 64), and with the compiled test the k-d
+#: tree's query is most of their cost (33 ms a batch for 12, 76 ms for 48): with 48 rather than
+#: 12 a 99.9 % target needs 39,961 QPs instead of 70,116, for the same partition. (Their mirror
+#: images, -x, free on a symmetric problem, saved only 2.5 % of the QPs.)
+_REF_MAX = 100_000
+_NEAREST = 48
+#: From this many regions on, :func:`_near_held` tests the rows with a compiled loop
+#: (:func:`dipctl.mpqp.kernels._held_among`) instead of one numpy product per region and
+#: round: 4,208 of those a batch took 157 ms of its 287 on both-constraints-case1 at 8,000
+#: regions. Below it, the ~0.3 s start of numba would cost more than it saves.
+_COMPILED_MIN = 1000
+
+
+def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST, compiled=False):
+    """For each scaled parameter of ``th`` (q, n), the region of ``fin`` that holds it among
+    the regions of its ``k`` nearest reference points (``ref_x`` (p, n), held by regions
+    ``ref_k`` (p,)), the nearest first, or -1: a strict test of that region's rows, the same as
+    :func:`_held`'s, so a parameter found here is covered (and feasible) with no QP. The regions
+    are large against the samples' spacing: with the cart bound on 20 steps and a 99.99 %
+    target, 9,242 of the 49,152 sampled parameters needed a QP (scipy's k-d tree; rebuilt each
+    batch). With ``compiled`` and at least ``_COMPILED_MIN`` regions the rows (``fin``'s
+    :meth:`~dipctl.mpqp.finalise._Finalised.stacked`) are tested by the compiled loop, with
+    the same answers (the products' last bits aside, at a parameter within rounding of
+    ``eps`` outside a row)."""
+    from scipy.spatial import cKDTree
+
+    out = np.full(len(th), -1, dtype=np.int64)
+    if not len(ref_x) or not len(th):
+        return out
+    k = min(k, len(ref_x))
+    _, nn = cKDTree(ref_x).query(th, k=k)
+    nn = np.asarray(nn, dtype=np.int64).reshape(len(th), k)
+    if compiled and len(fin.r) >= _COMPILED_MIN:
+        from dipctl.mpqp.kernels import _held_among
+
+        A, b, offs = fin.stacked()
+        _held_among(np.ascontiguousarray(th), nn, np.asarray(ref_k, dtype=np.int64), A, b,
+                    offs, float(eps), out)
+        return out
+    for j in range(k):
+        todo = np.flatnonzero(out < 0)
+        if not len(todo):
+            break
+        cand = ref_k[nn[todo, j]]
+        order = np.argsort(cand, kind="stable")
+        regs, starts = np.unique(cand[order], return_index=True)
+        for reg, at in zip(regs, np.split(todo[order], starts[1:]), strict=True):
+            inside = np.all(th[at] @ fin.R[reg].T <= fin.r[reg] + eps, axis=1)
+            out[at[inside]] = reg
+    return out
+
+
+def _held_by(fin, xs, ks, eps, compiled=False):
+    """For each scaled parameter of ``xs`` (q, n), ``ks[i]`` if region ``ks[i]`` of ``fin``
+    holds it (the test of :func:`_held`), else -1 (also where ``ks[i]`` is -1): the region of
+    a sampled parameter's optimal active set, tested for all the batch's parameters at once
+    (compiled as in :func:`_near_held`)."""
+    out = np.full(len(xs), -1, dtype=np.int64)
+    which = np.flatnonzero(ks >= 0)
+    if not len(which):
+        return out
+    if compiled and len(fin.r) >= _COMPILED_MIN:
+        from dipctl.mpqp.kernels import _held_among
+
+        A, b, offs = fin.stacked()
+        got = np.full(len(which), -1, dtype=np.int64)
+        _held_among(np.ascontiguousarray(xs[which]), np.arange(len(which), dtype=np.int64)
+                    .reshape(-1, 1), np.ascontiguousarray(ks[which]), A, b, offs, float(eps),
+                    got)
+        out[which] = got
+        return out
+    for i in which:
+        k = int(ks[i])
+        if np.all(fin.R[k] @ xs[i] <= fin.r[k] + eps):
+            out[i] = k
+    return out
+
+
+def _held(fin, bb, k, x, eps):
+    """The region of ``fin`` that holds the scaled parameter ``x``: region ``k`` if it does,
+    else any region whose bounding box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
+    if k is not None and np.all(fin.R[k] @ x <= fin.r[k] + eps):
+        return k
+    for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
+        if j != k and np.all(fin.R[j] @ x <= fin.r[j] + eps):
+            return int(j)
+    return -1
