@@ -369,3 +369,33 @@ def test_the_time_limit_stops_a_batch_midway(monkeypatch):
                           time_limit=0.5)
     assert time.perf_counter() - t0 < 2.0
     assert part.stats["coverage_met"] is False and part.n_regions == 2
+
+
+def test_the_nearest_reference_test_stops_when_it_finds_too_few(monkeypatch):
+    # It costs about what a QP does: after a batch in which it finds fewer than
+    # _NEAR_MIN_HITS of the samples it is not asked again (their QPs decide, and the result
+    # is the same); while it finds most, it is asked every batch.
+    from dipctl.mpqp import nearest, refine
+
+    calls = []
+
+    def counting(share):
+        def near(fin, th, *a, **k):
+            calls.append(len(th))
+            out = nearest._near_held(fin, th, *a, **k)
+            out[int(share * len(th)):] = -1  # (find at most this share)
+            return out
+        return near
+
+    H, F, G, W, S, lo, hi = _problem()
+    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-2, workers=1, coverage=0.9999)
+    batches = want.stats["refine_samples"] // refine._BATCH
+    assert batches >= 3
+    for share, asked in ((0.5, 1), (1.0, batches)):
+        calls.clear()
+        monkeypatch.setattr(refine, "_near_held", counting(share))
+        got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-2, workers=1, coverage=0.9999)
+        assert len(calls) == asked
+        np.testing.assert_array_equal(got.A, want.A)
+        np.testing.assert_array_equal(got.law_g, want.law_g)
+        assert got.stats["coverage_met"] and got.stats["refine_samples"] == batches * refine._BATCH

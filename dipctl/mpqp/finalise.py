@@ -20,6 +20,7 @@ class _Finalised:
         self._A = np.empty((1024, n))
         self._b = np.empty(1024)
         self._offs = [0]
+        self._bb = np.empty((0, 2, n))  # (bboxes(): the bounding boxes stacked, on demand)
 
     def add(self, R, r, act, bbox, centre, radius, law):
         at, m = self._offs[-1], len(r)
@@ -58,6 +59,14 @@ class _Finalised:
             inside = (samples[left] @ self.R[i].T <= self.r[i] + tol).all(axis=1)
             left = left[~inside]
         return np.sort(left)
+
+    def bboxes(self):
+        """The regions' bounding boxes, shape (regions, 2, n) (stacked on demand: only the
+        regions added since the last call are copied)."""
+        if len(self._bb) < len(self.bbox):
+            new = np.asarray(self.bbox[len(self._bb):]).reshape(-1, 2, self.n)
+            self._bb = np.concatenate([self._bb, new])
+        return self._bb
 
     def stacked(self):
         """(A (rows, n), b (rows,), offsets (regions + 1,) int64): every region's rows, views of

@@ -14,12 +14,18 @@ import numpy as np
 #: Nearly every sample that needs a QP lies in a region already (528,652 of 529,266 in a
 #: profiled run): the reference points are sparse against the thin regions in 6 dimensions.
 #: More nearest ones find more (on both-constraints-case1 at 8,000 regions: 48 % of a batch
-#: with 12, 69 % with 32, 75 % with 48, 79 % with 64), and with the compiled test the k-d
-#: tree's query is most of their cost (33 ms a batch for 12, 76 ms for 48): with 48 rather than
-#: 12 a 99.9 % target needs 39,961 QPs instead of 70,116, for the same partition. (Their mirror
-#: images, -x, free on a symmetric problem, saved only 2.5 % of the QPs.)
+#: with 12, 69 % with 32, 75 % with 48, 79 % with 64), but the k-d tree's query then costs
+#: more than the QPs it saves (next).
 _REF_MAX = 100_000
-_NEAREST = 48
+_NEAREST = 12
+#: The refinement stops using :func:`_near_held` after a batch in which it found fewer than
+#: this share of the samples it was given. Its cost per sample (the k-d tree's build and query
+#: in the build's own process, ~30 µs at 8,000 regions) is about a QP's (~50 µs, spread over
+#: the workers, which wait meanwhile), so it pays only while it finds most of them. On
+#: both-constraints-case1 with a 99.99 % target stopped at 120 s, QPs for every sample drew
+#: 2.16 million samples (16,103 regions, 99.980 % covered) against 1.35 million with 12
+#: nearest references (15,233, 99.974 %) and 1.47 million with 48 (15,365, 99.980 %).
+_NEAR_MIN_HITS = 0.75
 #: From this many regions on, :func:`_near_held` tests the rows with a compiled loop
 #: (:func:`dipctl.mpqp.kernels._held_among`) instead of one numpy product per region and
 #: round: 4,208 of those a batch took 157 ms of its 287 on both-constraints-case1 at 8,000

@@ -23,8 +23,15 @@ class _Pool:
     partition, are the same as with the forked pool.
     """
 
-    #: Rounds with fewer candidates than this run in-process.
+    #: Rounds with fewer candidates than this run in-process while the workers are not started
+    #: (so that small problems never start them)...
     MIN_BATCH = 256
+    #: ... and once they are (forked pool), rounds of at least this many go to them: a kept
+    #: region's task takes ~5-10 ms, against ~0.2 ms to send a chunk and get it back (a QP's,
+    #: ~50 µs, loses a little in the few such small rounds). The refinement's seeds come a few
+    #: at a time (a batch's misses and their neighbours: nearly every round below 256 near a
+    #: 99.99 % target), and ran on one core.
+    MIN_STARTED = 4
     #: Items per Dask task at most (a task costs a few ms on the scheduler and the network:
     #: about a hundred candidates' work; fewer, larger tasks balance worse at a round's end).
     DASK_CHUNK = 512
@@ -69,7 +76,8 @@ class _Pool:
             if len(items) < self.MIN_BATCH:
                 return map(fn, items)
             return self._dask_map(fn, items, on_wait)
-        if self.workers == 1 or len(items) < self.MIN_BATCH:
+        if self.workers == 1 or len(items) < (self.MIN_BATCH if self.pool is None
+                                              else self.MIN_STARTED):
             return map(fn, items)
         import multiprocessing
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from dipctl.mpqp.candidate import _KEPT, _THIN
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
-from dipctl.mpqp.nearest import _REF_MAX, _held, _held_by, _near_held
+from dipctl.mpqp.nearest import _NEAR_MIN_HITS, _REF_MAX, _held, _held_by, _near_held
 from dipctl.mpqp.symmetry import _one_of_each_pair
 from dipctl.mpqp.walk import _step_active_set, _task
 
@@ -246,6 +246,7 @@ class _Measure:
         # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
         self.ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
         self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
+        self.near = True  # (whether _near_held is still worth its cost: see _NEAR_MIN_HITS)
         self.drawn = self.feasible = self.qp_samples = self.added = self.neighbours_added = 0
 
     def past_deadline(self):
@@ -259,7 +260,7 @@ class _Measure:
             raise _Stop
 
     def _remember(self, xs, ks):
-        if xs:
+        if xs and self.near:
             self.ref_x = np.concatenate([self.ref_x, xs])[-_REF_MAX:]
             self.ref_k = np.concatenate([self.ref_k, ks])[-_REF_MAX:]
 
@@ -275,8 +276,12 @@ class _Measure:
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
         th = th[np.all(th @ self.B.T <= self.b + _OUTER_EPS, axis=1)]
-        # Most samples lie in the region of a sample seen before nearby: tested first (no QP).
-        where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
+        # Early on most samples lie in the region of a sample seen before nearby: tested first
+        # (no QP), until that finds too few to pay for itself (see _NEAR_MIN_HITS).
+        where = np.full(len(th), -1, dtype=np.int64)
+        if self.near:
+            where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
+            self.near = len(th) == 0 or np.mean(where >= 0) >= _NEAR_MIN_HITS
         ask = th[where < 0]
         self.qp_samples += len(ask)
         masks = []
@@ -295,7 +300,7 @@ class _Measure:
                                          dtype=np.int64), LOCATE_EPS, compiled=True)
         lost = np.flatnonzero(got < 0)
         if len(lost):
-            bb = np.asarray(fin.bbox).reshape(-1, 2, th.shape[1])
+            bb = fin.bboxes()
             for j in lost:
                 got[j] = _held(fin, bb, None, xs[j], LOCATE_EPS)
         feasible += len(feas)
