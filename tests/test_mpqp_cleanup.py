@@ -98,3 +98,49 @@ def test_pair_redundant_proves_only_implied_rows():
     edge = (0.5 + 0.01) / np.hypot(1.0, 0.01)
     assert not _pair_redundant(A[:1], np.array([edge]), B, b, bb_c, bb_h)[0]
     assert _pair_redundant(A[:1], np.array([edge + 2e-6]), B, b, bb_c, bb_h)[0]
+
+
+@pytest.mark.parametrize("branch", ["few rows: LPs only", "minrep first"])
+def test_a_shallow_facet_survives_an_lp_that_stops_short(branch, monkeypatch):
+    # daqp's LP maximum can stop ~2e-6 short of the true one on thin slabs, more than the
+    # slop a drop needs (1e-6). A facet that shaves only 2e-7 off a corner, whose LP
+    # (simulated here 2.5e-6 short) says "redundant", must still be kept: a maximum that near
+    # the threshold is re-solved by HiGHS. With the re-solve switched off, the same LP drops
+    # it (so this test sees the difference).
+    import daqp
+
+    import dipctl.mpqp.cleanup as cleanup
+    from dipctl.mpqp.lp import _RowsLP
+
+    monkeypatch.setattr(cleanup, "_FEW_UNDECIDED", 10 ** 6 if branch.startswith("few") else 0)
+    # (minrep calling every row redundant: each then goes to the LP)
+    monkeypatch.setattr(daqp, "minrep", lambda A, b: np.ones(len(b), dtype=np.intc))
+    real = _RowsLP.minimise
+
+    def short(self, f):
+        x, ok = real(self, f)
+        return x + 2.5e-6 * f, ok  # (f = -R_i, a unit row: R_i x falls by 2.5e-6)
+
+    monkeypatch.setattr(_RowsLP, "minimise", short)
+    n = 2
+    a, s = 1e-2, 2e-5  # (B cuts the corner (0.5, 1) of x <= 0.5 by a * s = 2e-7)
+    rows = [[1.0, 0.0], [1.0, a]]
+    rhs = [0.5, 0.5 + a * (1.0 - s)]
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # (loose rows, so that minrep's branch has rows to decide)
+        d = rng.standard_normal(2)
+        d /= np.linalg.norm(d)
+        rows.append(d)
+        rhs.append(3.0 + rng.uniform(0.0, 0.1))
+    R = np.array(rows)
+    norms = np.linalg.norm(R, axis=1)
+    R, r = R / norms[:, None], np.array(rhs) / norms
+    assert _lp_max(R, r, 1, n) - r[1] > 1e-7  # (B is a facet)
+    counter = _Counter()
+    ball = _region_radius(R, r, n, counter)
+    rays = np.array([[1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # (none hits B first)
+    kept = _minimal_rows(R, r, n, counter, rays, ball)[2]
+    assert 0 in kept and 1 in kept
+    monkeypatch.setattr(cleanup, "_LP_FUZZ", 0.0)  # (no re-solve: the short LP decides)
+    kept = _minimal_rows(R, r, n, counter, rays, ball)[2]
+    assert 0 in kept and 1 not in kept

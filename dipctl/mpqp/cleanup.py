@@ -7,7 +7,7 @@ import daqp
 import numpy as np
 
 from dipctl.mpqp.lp import _EYE2, _ZEROS2, _lp_bounds, _refine_radius, _RowsLP
-from dipctl.mpqp.tolerances import _DAQP_PRIMAL_TOL, _REDUNDANCY_SLOP
+from dipctl.mpqp.tolerances import _DAQP_PRIMAL_TOL, _LP_FUZZ, _REDUNDANCY_SLOP
 
 #: Rays per parameter dimension shot from each kept region's Chebyshev centre (facet certificates;
 #: 64 per dimension certified almost no more facets than 16 on the shipped problems).
@@ -115,7 +115,14 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
         LP's rows are every row alive (``exact``), else it is checked at the end."""
         x, ok = lp.minimise(-Rn[i])
         if ok and Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP:
-            return False
+            # daqp's maximum can fall short of the true one by ~2e-6 on thin slabs (measured
+            # against HiGHS), more than the slop: within _LP_FUZZ of the threshold the row is
+            # dropped only if HiGHS agrees (~0.5 rows a region on both-constraints-case1).
+            if Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP - _LP_FUZZ:
+                return False
+            top = lp.accurate_min(-Rn[i])
+            if top is not None and -top <= rn[i] - _REDUNDANCY_SLOP:
+                return False
         rise = Rn[i] @ (x - cc)
         if ok and rise > slack[i] > 0:
             ex_dir[i] = (x - cc) / rise

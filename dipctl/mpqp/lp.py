@@ -91,6 +91,13 @@ def _highs_max_last(Ar, br):
     """max of the last variable s.t. Ar y ≤ br, by HiGHS through highspy, its own Python API
     (one reused solver object: ~1 ms a call instead of ~4 ms through ``linprog``).
     Returns y, or None if HiGHS does not report an optimum."""
+    cost = np.zeros(Ar.shape[1])
+    cost[-1] = -1.0
+    return _highs_min(Ar, br, cost)
+
+
+def _highs_min(Ar, br, cost):
+    """argmin cost·y s.t. Ar y ≤ br by HiGHS (see :func:`_highs_max_last`), or None."""
     import highspy  # only here: most builds never need the accurate re-solve
 
     h = _HIGHS.get("h")
@@ -105,9 +112,7 @@ def _highs_max_last(Ar, br):
     lp = highspy.HighsLp()
     lp.num_col_ = nv
     lp.num_row_ = k
-    cost = np.zeros(nv)
-    cost[-1] = -1.0
-    lp.col_cost_ = cost
+    lp.col_cost_ = np.asarray(cost, dtype=float)
     lp.col_lower_ = np.full(nv, -inf)
     lp.col_upper_ = np.full(nv, inf)
     lp.row_lower_ = np.full(k, -inf)
@@ -188,6 +193,12 @@ class _RowsLP:
             self.first = True
             # (its own copies: the workspace keeps them, and the shared buffers are reused)
             self.setup = (R, r, low.copy(), sense.copy())
+
+    def accurate_min(self, f):
+        """min f·θ̃ by HiGHS with 1e-10 tolerances (a vertex: exact to rounding), or None."""
+        self.counter.lps += 1
+        x = _highs_min(self.R, self.r, f)
+        return None if x is None else float(f @ x)
 
     def minimise(self, f):
         """(x (n,), ok): the minimiser of f·θ̃ (a copy) and whether daqp reports an optimum."""
