@@ -65,7 +65,10 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    the share of the feasible ones that the regions hold (one QP each), and each feasible one in
    no region gets the region of its optimal active set, kept however thin (as for ``cover``),
    until the share measured before seeding meets the target or a limit stops it
-   (:mod:`dipctl.mpqp.refine`). The walk's regions are untouched: it only adds slivers.
+   (:mod:`dipctl.mpqp.refine`). The walk's regions are untouched: it only adds slivers. A
+   sample's QP names its active set, whose region is tested first, all of a batch's at once
+   (compiled from 1,000 regions on: :mod:`dipctl.mpqp.nearest`); while the regions are few
+   and large, the regions of its nearest earlier samples are tried before any QP.
 6. **Clean-up** of each kept region: rows that hold on the whole box are dropped without an LP;
    rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
    through it); the bounding box (at most 2·nθ LPs: none for a box face a ray hit first) is
@@ -73,9 +76,13 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    holds on all of it; daqp's ``minrep`` (in C) names the rows whose plane meets the region,
    which are kept with no LP; each row it calls redundant is proved so by one nearly parallel
    row and the bounding box (a weak-duality bound, no LP) or by one LP over the rows minrep
-   kept (a superset of the region: its maximum bounds the true one), and kept otherwise, so a
-   facet is never dropped whatever minrep answers. Every facet's way out is checked against the
-   kept rows. On both-constraints-case1 this takes 81 instead of 274 LPs a region. The law
+   kept (a superset of the region: its maximum bounds the true one; one warm-started daqp
+   workspace for all of a region's rows, and HiGHS where daqp's maximum is within its known
+   shortfall of the threshold), and kept otherwise, so a facet is never dropped whatever
+   minrep answers. Every facet's way out is checked against the kept rows (for the regions
+   whose facets are crossed). On both-constraints-case1 this takes ~45 LPs a region (274
+   before these steps); the regions keep ~134 facets each, two thirds of which shave less
+   than 1e-7 off the region (measured by HiGHS, row by row). The law
    z(θ) is computed in the original coordinates by a null-space KKT solve with iterative
    refinement in extended precision.
 
@@ -110,12 +117,13 @@ One per stage (``dipctl/mpqp/``); the numbers are the steps above.
 - ``licq.py``: LICQ of an active set (the factor of M_A M_Aᵀ).
 - ``critical_region.py``: an active set's region rows and the lexicographic rule.
 - ``kernels.py``: the compiled (numba) per-candidate arithmetic of ``licq.py`` and
-  ``critical_region.py``, bit for bit the numpy formulation's.
+  ``critical_region.py``, bit for bit the numpy formulation's, and the point test of
+  ``nearest.py``.
 - ``candidate.py``: 4, one candidate decided (kept, thin, empty, ...) and its neighbours.
 - ``walk.py``: 4, the adjacency walk and the tasks the workers run (``_TASK``).
 - ``pool.py``: the forked worker processes.
 - ``repair.py``: 5, the repair check; ``cover.py``: the ``cover`` points; ``refine.py``: the
-  coverage target.
+  coverage target; ``nearest.py``: its point test (which region holds a sample).
 - ``cleanup.py``: 6, redundant rows, facet certificates and exits, the bounding box.
 - ``law.py``: 6, the affine law z(θ) of an active set.
 - ``finalise.py``: the kept regions assembled into a :class:`Partition`'s arrays.
