@@ -144,3 +144,31 @@ def test_a_shallow_facet_survives_an_lp_that_stops_short(branch, monkeypatch):
     monkeypatch.setattr(cleanup, "_LP_FUZZ", 0.0)  # (no re-solve: the short LP decides)
     kept = _minimal_rows(R, r, n, counter, rays, ball)[2]
     assert 0 in kept and 1 not in kept
+
+
+def test_the_bounding_box_holds_the_region_when_its_lps_stop_short(monkeypatch):
+    # The bounding box decides rows with no LP (a row that holds on all of it is dropped), so
+    # it must contain the region even when daqp's LPs stop short of their optimum (~2e-6 on
+    # thin slabs; simulated here 2e-6 short): it is padded by that shortfall.
+    import daqp
+
+    import dipctl.mpqp.cleanup as cleanup
+
+    real = daqp.solve
+
+    def short(H, f, *args, **kw):
+        x, fval, flag, info = real(H, f, *args, **kw)
+        return x + 2e-6 * np.asarray(f), fval, flag, info  # (f·x 2e-6 above the minimum)
+
+    monkeypatch.setattr(cleanup.daqp, "solve", short)
+    for seed in range(4):
+        n = 4
+        R, r = _polytope(seed, n)
+        box = cleanup._bbox(np.vstack([R, np.eye(n), -np.eye(n)]),
+                            np.concatenate([r, np.ones(2 * n)]), n, _Counter())
+        for j in range(n):
+            e = np.zeros(n)
+            e[j] = 1.0
+            lo = linprog(e, A_ub=R, b_ub=r, bounds=[(-1.0, 1.0)] * n, method="highs").fun
+            hi = -linprog(-e, A_ub=R, b_ub=r, bounds=[(-1.0, 1.0)] * n, method="highs").fun
+            assert box[0, j] <= lo and hi <= box[1, j]

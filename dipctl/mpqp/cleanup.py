@@ -249,6 +249,8 @@ def _bbox(R, r, n, counter, face_hit=None):
                                        primal_tol=_DAQP_PRIMAL_TOL)
             if flag == 1:
                 out[side, j] = x[j]
-    # Pad against the LP's last digits (an outer box is all that is needed); not clipped to
-    # the box, so that a maximum at the box's face shows (see _minimal_rows).
-    return out + np.array([[-1e-7], [1e-7]])
+    # Padded by the LP's known shortfall (it returns a feasible point, up to ~2e-6 short of
+    # the optimum on thin slabs): an outer box is all that is needed, and the rows that hold on
+    # all of it are dropped with no LP. Not clipped to the box, so that a maximum at the box's
+    # face shows (see _minimal_rows).
+    return out + np.array([[-_LP_FUZZ], [_LP_FUZZ]])
