@@ -13,10 +13,10 @@ from dipctl import regions as _regions
 #: met only when confirmed on a fresh sample (a version-4 file's "met" may not hold). 6: a
 #: symmetric problem's regions come in exact mirror pairs (:mod:`dipctl.mpqp.symmetry`), so a
 #: build's partition differs from version 5's where a thinness verdict was borderline. 7: the
-#: redundancy LPs of a region share one warm-started daqp workspace, and a row their maximum
-#: calls redundant by less than the LP's known shortfall is re-solved by HiGHS, so a region may
-#: keep a redundant row that version 6 dropped, or the reverse (its law and its set are the
-#: same).
+#: redundancy LPs of a region share one warm-started daqp workspace, a row their maximum calls
+#: redundant by less than the LP's known shortfall is re-solved by HiGHS, and the bounding box
+#: is padded by that shortfall: a region may keep a redundant row that version 6 dropped, or
+#: the reverse (its law and its set are the same), and its bounding box is 3e-6 wider.
 ENGINE_VERSION = "7"
 
 
