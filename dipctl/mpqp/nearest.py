@@ -1,6 +1,7 @@
 """The refinement's point test (:mod:`dipctl.mpqp.refine`): which region of the growing
 partition holds each sampled parameter, tried among the regions of its nearest reference
-points (:func:`_near_held`), or among those whose bounding box holds it (:func:`_held`).
+points (:func:`_near_held`, before any QP), in the region of its optimal active set
+(:func:`_held_by`, after its QP), or among those whose bounding box holds it (:func:`_held`).
 
 Both tests are strict (a region's own rows, within ``eps``), so a parameter given a region here
 is covered and feasible with no QP; one given none gets its QP.
