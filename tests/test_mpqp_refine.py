@@ -199,7 +199,7 @@ def test_near_held_finds_only_regions_that_hold_the_point():
     th = np.random.default_rng(3).uniform(-1.0, 1.0, size=(2000, 2))
     got = _near_held(fin, th, ref_x, ref_k, 0.0, k=1)
     bb = np.array([[[-1.0, -1.0], [0.0, 1.0]], [[0.1, -1.0], [1.0, 1.0]]])
-    want = np.array([_held(fin, bb, None, x, 0.0) for x in th])
+    want = np.array([_held(fin, bb, x, 0.0) for x in th])
     np.testing.assert_array_equal(got, want)  # (the gap 0 < x < 0.1 gets -1: a QP decides)
     assert (got == -1).any() and (got == 0).any() and (got == 1).any()
     # A reference point whose region does not hold the sample never lends it that region.

@@ -185,14 +185,14 @@ class _RowsLP:
 
     def __init__(self, R, r, n, counter, warm=False):
         self.R, self.r, self.n, self.counter = R, r, n, counter
-        self.model = None
+        self.model = self.pending = None
         if warm:
             low, sense = _lp_bounds(len(r))
             self.model = daqp.Model()
             self.model.settings = {"eps_prox": 1e-2, "primal_tol": _DAQP_PRIMAL_TOL}
-            self.first = True
-            # (its own copies: the workspace keeps them, and the shared buffers are reused)
-            self.setup = (R, r, low.copy(), sense.copy())
+            # (the workspace is set up with the first cost; its own copies of the bounds: it
+            # keeps them, and the shared buffers are reused)
+            self.pending = (R, r, low.copy(), sense.copy())
 
     def accurate_min(self, f):
         """min f·θ̃ by HiGHS with 1e-10 tolerances (a vertex: exact to rounding), or None."""
@@ -205,10 +205,10 @@ class _RowsLP:
         if self.model is None:
             return _lp_min(self.R, self.r, f, self.n, self.counter)
         self.counter.lps += 1
-        if self.first:
-            R, r, low, sense = self.setup
+        if self.pending is not None:
+            R, r, low, sense = self.pending
             self.model.setup(_ZEROS2[self.n], f, R, r, low, sense)
-            self.first = False
+            self.pending = None
         else:
             self.model.update(f=f)
         x, _, flag, _ = self.model.solve()

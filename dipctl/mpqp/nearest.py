@@ -38,7 +38,7 @@ def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST, compiled=False):
     """For each scaled parameter of ``th`` (q, n), the region of ``fin`` that holds it among
     the regions of its ``k`` nearest reference points (``ref_x`` (p, n), held by regions
     ``ref_k`` (p,)), the nearest first, or -1: a strict test of that region's rows, the same as
-    :func:`_held`'s, so a parameter found here is covered (and feasible) with no QP. The regions
+    :func:`_holds`'s, so a parameter found here is covered (and feasible) with no QP. The regions
     are large against the samples' spacing: with the cart bound on 20 steps and a 99.99 %
     target, 9,242 of the 49,152 sampled parameters needed a QP (scipy's k-d tree; rebuilt each
     batch). With ``compiled`` and at least ``_COMPILED_MIN`` regions the rows (``fin``'s
@@ -75,7 +75,7 @@ def _near_held(fin, th, ref_x, ref_k, eps, k=_NEAREST, compiled=False):
 
 def _held_by(fin, xs, ks, eps, compiled=False):
     """For each scaled parameter of ``xs`` (q, n), ``ks[i]`` if region ``ks[i]`` of ``fin``
-    holds it (the test of :func:`_held`), else -1 (also where ``ks[i]`` is -1): the region of
+    holds it (:func:`_holds`), else -1 (also where ``ks[i]`` is -1): the region of
     a sampled parameter's optimal active set, tested for all the batch's parameters at once
     (compiled as in :func:`_near_held`)."""
     out = np.full(len(xs), -1, dtype=np.int64)
@@ -93,18 +93,20 @@ def _held_by(fin, xs, ks, eps, compiled=False):
         out[which] = got
         return out
     for i in which:
-        k = int(ks[i])
-        if np.all(fin.R[k] @ xs[i] <= fin.r[k] + eps):
-            out[i] = k
+        if _holds(fin, int(ks[i]), xs[i], eps):
+            out[i] = ks[i]
     return out
 
 
-def _held(fin, bb, k, x, eps):
-    """The region of ``fin`` that holds the scaled parameter ``x``: region ``k`` if it does,
-    else any region whose bounding box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
-    if k is not None and np.all(fin.R[k] @ x <= fin.r[k] + eps):
-        return k
+def _held(fin, bb, x, eps):
+    """The region of ``fin`` that holds the scaled parameter ``x`` among those whose bounding
+    box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
     for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
-        if j != k and np.all(fin.R[j] @ x <= fin.r[j] + eps):
+        if _holds(fin, j, x, eps):
             return int(j)
     return -1
+
+
+def _holds(fin, k, x, eps):
+    """Whether region ``k`` of ``fin`` holds the scaled parameter ``x`` (n,), within ``eps``."""
+    return bool(np.all(fin.R[k] @ x <= fin.r[k] + eps))

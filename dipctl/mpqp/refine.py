@@ -302,7 +302,7 @@ class _Measure:
         if len(lost):
             bb = fin.bboxes()
             for j in lost:
-                got[j] = _held(fin, bb, None, xs[j], LOCATE_EPS)
+                got[j] = _held(fin, bb, xs[j], LOCATE_EPS)
         feasible += len(feas)
         for i, x, k in zip(feas, xs, got, strict=True):
             if k < 0:
