@@ -38,8 +38,10 @@ import numpy as np
 #: (slopes ~2e4 N per scaled unit), ~1e-7 N on the study's.
 LOCATE_EPS = 1e-9
 
-#: Rows x points evaluated at once in :func:`locate_all` (bounds the temporary memory).
-_BLOCK_ENTRIES = 2_000_000
+#: Rows x points evaluated at once in :func:`locate_all`: it bounds the temporary memory
+#: (2 MB), and a block that stays in the cache is faster than a larger one (measured on
+#: 250 to 185,746 rows: 1.2-2x).
+_BLOCK_ENTRIES = 250_000
 
 
 def locate_all(A, b, offsets, theta, tol=LOCATE_EPS):
@@ -69,12 +71,23 @@ def locate_all(A, b, offsets, theta, tol=LOCATE_EPS):
         return out
     starts = np.asarray(offsets[:-1], dtype=np.int64)
     block = max(1, _BLOCK_ENTRIES // max(1, A.shape[0]))
+    # Points by rows, each region's rows contiguous (_worst_slacks): θ Aᵀ is ~4x faster than
+    # A θᵀ through BLAS on these shapes (few columns), and the per-region minimum runs along
+    # memory. The slacks are the same bits as A θᵀ's (checked on 250 to 185,746 rows).
+    At = np.ascontiguousarray(A.T)
     for s in range(0, n, block):
-        th = theta[s : s + block]
-        slack = b[:, None] - A @ th.T  # (total_rows, block)
-        worst = np.minimum.reduceat(slack, starts, axis=0)  # (n_regions, block)
-        out[s : s + block] = choose_region(worst, tol)
+        out[s : s + block] = choose_region(_worst_slacks(At, b, starts, theta[s : s + block]),
+                                           tol)
     return out
+
+
+def _worst_slacks(At, b, starts, theta):
+    """The smallest slack ``b - A θ`` of each region at each point, (n_regions, k), from
+    ``At`` = Aᵀ (ntheta, rows) contiguous, ``b`` (rows,), the regions' first rows ``starts``
+    (n_regions,) and ``theta`` (k, ntheta)."""
+    slack = theta @ At  # (k, rows)
+    np.subtract(b, slack, out=slack)
+    return np.minimum.reduceat(slack, starts, axis=1).T
 
 
 #: Slacks above -_TIE count as "inside" exactly (rounding of b - Aθ on a facet is ~1e-16).
@@ -239,15 +252,13 @@ class SearchTree:
             rows = np.concatenate([np.arange(offsets[r], offsets[r + 1]) for r in cand])
             counts = offsets[cand + 1] - offsets[cand]
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            Ar, br = A[rows], b[rows, None]
+            At, br = np.ascontiguousarray(A[rows].T), b[rows]
             # Points in chunks: a leaf of a sliver partition can hold thousands of regions'
             # rows, and (rows x points) slacks must stay within _BLOCK_ENTRIES.
             step = max(1, _BLOCK_ENTRIES // len(rows))
             for s in range(0, len(group), step):
                 part = group[s : s + step]
-                slack = br - Ar @ theta[part].T
-                worst = np.minimum.reduceat(slack, starts, axis=0)
-                pick = choose_region(worst, tol)
+                pick = choose_region(_worst_slacks(At, br, starts, theta[part]), tol)
                 out[part] = np.where(pick >= 0, cand[pick], -1)
         return out
 

@@ -73,6 +73,48 @@ def test_a_well_posed_partition_checks_clean_and_a_broken_one_does_not():
     assert check_partition(nan)["check_failed"] == check_partition(nan)["check_points"]
 
 
+def test_the_certificate_accepts_any_valid_multipliers_and_rejects_a_wrong_active_set():
+    # min ½|z|² - θ(z1 + 0.1 z2) s.t. z1 <= 0, z2 <= 0 (and z1 + z2 <= w): for θ in [1, 2]
+    # the optimum is z = 0. With w = 0 all three rows are active at that vertex, and the
+    # least-norm multipliers of the three, (0.63, -0.27, 0.37) θ, are negative, though
+    # λ = (1, 0.1, 0) θ is valid: the certificate must find a valid one (non-negative least
+    # squares). With only z1 <= 0 called active no multiplier makes z = 0 stationary; with the
+    # cost's second slope reversed (-θ(z1 - 0.1 z2)) only a negative multiplier of z2 <= 0 does.
+    from dipctl.mpqp import Partition
+
+    G = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    part = dipctl.solve_mpqp(np.eye(2), np.array([[-1.0], [-0.1]]), G, np.array([0, 0, 1.0]),
+                             np.zeros((3, 1)), [1.0], [2.0], tol=1e-9)
+    assert part.n_regions == 1 and part.active.tolist() == [[True, True, False]]
+    assert part.stats["check_failed"] == 0
+    d = part.to_arrays()
+    d["W"] = np.zeros(3)
+    d["active"] = np.ones((1, 3), dtype=bool)
+    assert check_partition(Partition.from_arrays(d))["check_failed"] == 0
+    d["active"] = np.array([[True, False, False]])
+    wrong = check_partition(Partition.from_arrays(d))
+    assert wrong["check_failed"] == wrong["check_points"] > 1000
+    d["active"] = np.array([[True, True, False]])
+    d["F"] = np.array([[-1.0], [0.1]])
+    sign = check_partition(Partition.from_arrays(d))
+    assert sign["check_failed"] == sign["check_points"] > 1000
+
+
+def test_the_certificate_of_many_regions_at_once_fails_where_each_law_is_wrong():
+    # Every region's law checked at once: a law made wrong in one region in three must fail at
+    # exactly the points located there, and nowhere else.
+    part = dipctl.solve_mpqp(*_study_problem(dipctl.load_scenario("paper-case1")), tol=1e-9)
+    law_g = part.law_g.copy()
+    law_g[::3] += 1e-3
+    bad = dataclasses.replace(part, law_g=law_g, _cache={})
+    X = np.random.default_rng(5).uniform(part.lower, part.upper, (3000, part.ntheta))
+    idx = part.locate(X)
+    from dipctl.mpqp.check import _certify
+
+    ok = _certify(bad, idx, X, 1e-8)
+    assert np.array_equal(ok, idx % 3 != 0) and 0 < ok.sum() < len(X)
+
+
 def test_a_region_repeated_is_counted():
     # The engine keeps one region per active set; the check counts any repeat (here region 3
     # appended again, as the refinement's step once did).

@@ -26,16 +26,19 @@ _LOCATE_ALL_ENTRIES = 20_000_000
 CHECK_CENTRES = 500
 
 
-def _certify_many(part, r, thetas, rtol):
-    """Whether region r's law at each θ of ``thetas`` (q, ntheta) is a KKT point of the QP at
-    θ, (q,) bool, in the problem's own units: every row met, stationarity over the region's
+def _certify(part, regions, thetas, rtol):
+    """Whether the law of region ``regions[k]`` at ``thetas[k]`` is a KKT point of the QP there,
+    (q,) bool, in the problem's own units: every row met, stationarity over the region's
     active rows with non-negative multipliers, each to ``rtol`` relative to the terms' sizes.
-    The multipliers are the least-squares ones (all points at once); where one is negative (a
-    degenerate vertex, where the least-norm multipliers may be negative) a non-negative
-    least-squares fit decides instead, so any valid choice certifies. Independent of the
-    engine's normalisation, so it catches what ill-conditioning breaks."""
+    The multipliers are the least-squares ones (the pseudo-inverse of each point's active
+    rows, all points with as many active rows at once); where one is negative (a degenerate
+    vertex, where the least-norm multipliers may be negative) a non-negative least-squares fit
+    decides instead, so any valid choice certifies. Independent of the engine's normalisation,
+    so it catches what ill-conditioning breaks. Shapes: regions (q,) int, thetas (q, ntheta)."""
     Th = thetas.T  # (ntheta, q)
-    Z = part.law_F[r] @ Th + part.law_g[r][:, None]  # (nz, q)
+    # (all points at once: one region at a time cost ~100 µs of numpy calls a region, most of
+    # a small build's check)
+    Z = np.einsum("kij,kj->ik", part.law_F[regions], thetas) + part.law_g[regions].T  # (nz, q)
     ok = np.all(np.isfinite(Z), axis=0)
     G, H = part.G, part.H
     rhs = part.W[:, None] + part.S @ Th
@@ -46,22 +49,31 @@ def _certify_many(part, r, thetas, rtol):
         scale = (np.abs(G).sum(axis=1)[:, None] * zmax[None, :] + np.abs(part.W)[:, None]
                  + np.abs(part.S) @ np.abs(Th) + 1e-300)
         ok &= np.max((G @ Z - rhs) / scale, axis=0, initial=-np.inf) <= rtol
-    grad = H @ Z + part.F @ Th + part.c[:, None]
+    grad = H @ Z + part.F @ Th + part.c[:, None]  # (nz, q)
     gscale = np.abs(H) @ np.abs(Z) + np.abs(part.F) @ np.abs(Th) + np.abs(part.c)[:, None]
-    act = part.active[r]
-    if act.any():
-        Ga = G[act].T  # (nz, na)
-        lam = np.linalg.lstsq(Ga, -np.where(np.isfinite(grad), grad, 0.0), rcond=None)[0]
-        neg = np.flatnonzero(ok & np.any(lam < 0.0, axis=0))
+    resid = grad.copy()
+    # The pseudo-inverse of each region's active rows once, for all of its points.
+    uniq, which = np.unique(regions, return_inverse=True)
+    n_act = part.active[uniq].sum(axis=1)
+    for na in np.unique(n_act[n_act > 0]):
+        these = np.flatnonzero(n_act == na)  # (positions in uniq)
+        at = np.flatnonzero(np.isin(which, these))  # (their points)
+        rows = np.nonzero(part.active[uniq[these]])[1].reshape(len(these), na)  # (in order)
+        Gr = np.swapaxes(G[rows], 1, 2)  # (regions, nz, na)
+        # (numpy's lstsq cut-off, eps x the larger dimension, as the region-by-region check had)
+        P = np.linalg.pinv(Gr, rcond=np.finfo(float).eps * max(Gr.shape[1:]))
+        pos = np.searchsorted(these, which[at])
+        Ga = Gr[pos]  # (k, nz, na): each point's active rows
+        g = np.where(np.isfinite(grad[:, at]), grad[:, at], 0.0).T[:, :, None]  # (k, nz, 1)
+        lam = -(P[pos] @ g)[:, :, 0]  # (k, na)
+        neg = np.flatnonzero(ok[at] & np.any(lam < 0.0, axis=1))
         if len(neg):
             from scipy.optimize import nnls
 
-            for q in neg:
-                lam[:, q] = nnls(Ga, -grad[:, q])[0]
-        resid = grad + Ga @ lam
-        gscale = gscale + np.abs(Ga) @ np.abs(lam)
-    else:
-        resid = grad
+            for j in neg:
+                lam[j] = nnls(Ga[j], -grad[:, at[j]])[0]
+        resid[:, at] += (Ga @ lam[:, :, None])[:, :, 0].T
+        gscale[:, at] += (np.abs(Ga) @ np.abs(lam)[:, :, None])[:, :, 0].T
     with np.errstate(invalid="ignore"):
         ok &= np.all(np.abs(resid) <= rtol * np.maximum(gscale, 1e-300), axis=0)
     return ok
@@ -142,7 +154,7 @@ def _locate_by_active_set(part, U, feasible):
 
 def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHECK_RTOL) -> dict:
     """A partition's check of itself: its law certified as the QP's optimum (KKT, in the
-    problem's own units: :func:`_certify_many`) at up to ``CHECK_CENTRES`` Chebyshev centres and at
+    problem's own units: :func:`_certify`) at up to ``CHECK_CENTRES`` Chebyshev centres and at
     ``samples`` uniform parameters of the box (seeded), of which those where the QP is
     infeasible must lie in no region (on a large partition only the first
     ``CHECK_INFEASIBLE`` are located); and its coverage: the share of the
@@ -177,9 +189,8 @@ def check_partition(part, samples: int = 1000, seed: int = 0, rtol: float = CHEC
     elif part.n_regions:
         idx[n_cent:] = _locate_by_active_set(part, U, feasible)
     ok = np.zeros(len(X), dtype=bool)
-    for r in np.unique(idx[idx >= 0]):
-        at = np.flatnonzero(idx == r)
-        ok[at] = _certify_many(part, r, X[at], rtol)
+    held = np.flatnonzero(idx >= 0)
+    ok[held] = _certify(part, idx[held], X[held], rtol)
     in_u = idx[n_cent:] >= 0
     if small:
         # A certified law meets every row, so its parameter is feasible; the QP decides the
