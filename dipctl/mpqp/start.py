@@ -4,6 +4,8 @@ feasible set). The walk, the repair and the cover passes ask it too."""
 
 from __future__ import annotations
 
+import threading
+
 import daqp
 import numpy as np
 
@@ -36,32 +38,44 @@ def _qp_active_set(nrm, theta_s, counter):
 
     ``theta_s`` (nθ,). Returns the sorted list of active kept-row indices, or None where the QP
     is infeasible. The walk asks this at every facet it steps over (~30,000 times on the
-    both-constraints problem): the constant arguments come from :func:`_qp_constants`."""
+    both-constraints problem), in this process's workspace (:func:`_qp_workspace`)."""
     m, nz = nrm.M.shape
     counter.qps += 1
     if m == 0:
         return []
-    eye, zeros, low, sense = _qp_constants(m, nz)
-    b = nrm.d + nrm.E @ theta_s
-    _, _, flag, info = daqp.solve(eye, zeros, nrm.M, b, low, sense, primal_tol=1e-12)
+    model, b, sense = _qp_workspace(nrm)
+    np.add(nrm.d, nrm.E @ theta_s, out=b)
+    # A cold start every time (the working set cleared: the answer does not depend on what
+    # this process solved before, so neither does the partition on the number of workers);
+    # only daqp's set-up of M is kept: ~12-19 µs a QP instead of ~26-33 µs through
+    # daqp.solve on both-constraints-case1, the same active sets on 20,000 samples.
+    sense.fill(0)
+    model.update(bupper=b, sense=sense)
+    _, _, flag, info = model.solve()
     if flag != 1:
         return None
     return np.flatnonzero(info["lam"] > 0).tolist()
 
 
-#: nz -> H = I (nz, nz) and f = 0 (nz,) of the least-distance QP (see _qp_active_set).
-_QP_CONSTANTS = {}
+#: This thread's daqp workspace for the least-distance QP of one normalised problem (see
+#: _qp_workspace). Per thread: a Dask worker given by the user may run several tasks at once.
+_WORKSPACE = threading.local()
 
 
-def _qp_constants(m, nz):
-    """The constant arguments of the least-distance QP with m rows and nz variables: H = I
-    (nz, nz), f = 0 (nz,) made once per size, and the lower bounds -inf (m,) and sense flags
-    (m,) of :func:`dipctl.mpqp.lp._lp_bounds` (daqp reads them only): making them on every
-    call cost about half as much as the solve."""
-    got = _QP_CONSTANTS.get(nz)
-    if got is None:
-        got = _QP_CONSTANTS[nz] = (np.eye(nz), np.zeros(nz))
-    return (*got, *_lp_bounds(m))
+def _qp_workspace(nrm):
+    """(daqp.Model set up with M of ``nrm``, right-hand side buffer (m,), sense buffer (m,)),
+    made once per problem and thread. The model keeps the buffers it was given (and writes
+    the working set into the sense flags), so they live here beside it."""
+    ws = _WORKSPACE
+    if getattr(ws, "nrm", None) is not nrm:
+        m, nz = nrm.M.shape
+        ws.low, ws.sense = (a.copy() for a in _lp_bounds(m))
+        ws.b = nrm.d.copy()
+        ws.model = daqp.Model()
+        ws.model.settings = {"primal_tol": 1e-12}
+        ws.model.setup(np.eye(nz), np.zeros(nz), nrm.M, ws.b, ws.low, ws.sense)
+        ws.nrm = nrm  # (held, so that M outlives the model)
+    return ws.model, ws.b, ws.sense
 
 
 def _feasible_parameter(nrm, counter):
