@@ -68,6 +68,21 @@ def test_the_compiled_test_gives_the_plain_loops_answers():
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(plain, want)
     assert (want >= 0).sum() > 100
+    # The lowest region whose bounding box and rows both hold each parameter. (These boxes are
+    # not the regions' own: they cut some regions, so a test that ignored them would differ.)
+    bb = np.stack([np.maximum(centres - 0.6, -1.0), np.minimum(centres + 0.6, 1.0)], axis=1)
+    want = np.array([next((k for k in range(len(centres))
+                           if np.all((bb[k, 0] <= x) & (x <= bb[k, 1]))
+                           and np.all(fin.R[k] @ x <= fin.r[k] + 1e-9)), -1) for x in th])
+    got = nearest._held(fin, bb, th, 1e-9, compiled=True)
+    plain = nearest._held(fin, bb, th, 1e-9)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(plain, want)
+    assert (want >= 0).mean() > 0.5 and (want < 0).sum() > 20
+    # (and the boxes matter: without them more parameters find a region)
+    assert (nearest._held(fin, np.stack([-np.ones_like(bb[:, 0]), np.ones_like(bb[:, 0])],
+                                        axis=1), th, 1e-9, compiled=True) >= 0).sum() > (
+        want >= 0).sum()
 
 
 def test_the_stacked_rows_grow_with_the_partition():

@@ -199,7 +199,7 @@ def test_near_held_finds_only_regions_that_hold_the_point():
     th = np.random.default_rng(3).uniform(-1.0, 1.0, size=(2000, 2))
     got = _near_held(fin, th, ref_x, ref_k, 0.0, k=1)
     bb = np.array([[[-1.0, -1.0], [0.0, 1.0]], [[0.1, -1.0], [1.0, 1.0]]])
-    want = np.array([_held(fin, bb, x, 0.0) for x in th])
+    want = _held(fin, bb, th, 0.0)
     np.testing.assert_array_equal(got, want)  # (the gap 0 < x < 0.1 gets -1: a QP decides)
     assert (got == -1).any() and (got == 0).any() and (got == 1).any()
     # A reference point whose region does not hold the sample never lends it that region.
@@ -399,3 +399,29 @@ def test_the_nearest_reference_test_stops_when_it_finds_too_few(monkeypatch):
         np.testing.assert_array_equal(got.A, want.A)
         np.testing.assert_array_equal(got.law_g, want.law_g)
         assert got.stats["coverage_met"] and got.stats["refine_samples"] == batches * refine._BATCH
+
+
+def test_the_outer_bound_screened_in_two_stages_gives_the_full_tests_answers():
+    # Random supporting rows of a ball, many nearly redundant: the first stage's few rows
+    # reject what the bound rejects on its own sample, the second tests every row; the
+    # answers are the full product's on fresh samples, and on no rows at all.
+    from dipctl.mpqp.refine import _OUTER_EPS, _Screened
+
+    rng = np.random.default_rng(8)
+    n = 5
+    B = rng.standard_normal((900, n))
+    B /= np.linalg.norm(B, axis=1, keepdims=True)
+    b = rng.uniform(0.6, 0.9, len(B))
+    screened = _Screened(B, b, n)
+    assert 0 < screened.first_b.size < 64
+    th = rng.uniform(-1.0, 1.0, size=(20000, n))
+    want = np.all(th @ B.T <= b + _OUTER_EPS, axis=1)
+    assert 0.001 < want.mean() < 0.5
+    np.testing.assert_array_equal(screened.holds(th), want)
+    # (a sample just inside and just outside one row, within the tolerance and beyond it)
+    x = B[0] * (b[0] + 0.5 * _OUTER_EPS)
+    y = B[0] * (b[0] + 2.0 * _OUTER_EPS)
+    assert screened.holds(np.array([x, y])).tolist() == np.all(
+        np.array([x, y]) @ B.T <= b + _OUTER_EPS, axis=1).tolist()
+    empty = _Screened(np.zeros((0, n)), np.zeros(0), n)
+    assert empty.holds(th).all()

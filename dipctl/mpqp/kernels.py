@@ -1,7 +1,8 @@
 """Compiled (numba) kernels for the per-candidate work of the walk: LICQ of an active set with
 the inverse of M_A M_Aᵀ (:func:`_licq_inverse`), its critical region's rows
 (:func:`_region_values`, then :func:`_scaled_rows`) and the LICQ test of one more row
-(:func:`_extension_pivot`); and the refinement's point test (:func:`_held_among`).
+(:func:`_extension_pivot`); and the refinement's point tests (:func:`_held_among`,
+:func:`_held_in_boxes`).
 
 Why: formed with numpy, a candidate's rows cost ~100-175 µs on the 304-row both-constraints
 problem, almost all of it the overhead of ~25 numpy calls on small arrays (~27 µs here); the
@@ -204,7 +205,6 @@ def _held_among(th, nn, ref_k, A, b, offs, eps, out):
     A (rows, n), b (rows,), offs (regions + 1,), out (q,) int64. (Plain sums, not numpy's
     products: the answers are the same but at a parameter within rounding of ``eps``.)"""
     q, kk = nn.shape
-    n = th.shape[1]
     tried = np.empty(kk, np.int64)
     for i in range(q):
         nt = 0
@@ -219,14 +219,41 @@ def _held_among(th, nn, ref_k, A, b, offs, eps, out):
                 continue
             tried[nt] = reg
             nt += 1
-            inside = True
-            for row in range(offs[reg], offs[reg + 1]):
-                s = 0.0
-                for c in range(n):
-                    s += A[row, c] * th[i, c]
-                if s > b[row] + eps:
-                    inside = False
-                    break
-            if inside:
+            if _rows_hold(A, b, offs[reg], offs[reg + 1], th[i], eps):
                 out[i] = reg
                 break
+
+
+@numba.njit(cache=True)
+def _held_in_boxes(xs, bb, A, b, offs, eps, out):
+    """The refinement's last point test (:func:`dipctl.mpqp.nearest._held`): ``out[i]`` = the
+    lowest region k whose bounding box ``bb[k]`` ((2, n): lower, upper) holds ``xs[i]`` and
+    whose rows ``A[offs[k]:offs[k + 1]] θ̃ ≤ b[...] + eps`` hold there, left as it is (-1)
+    where none does. Shapes: xs (q, n), bb (regions, 2, n), A (rows, n), b (rows,), offs
+    (regions + 1,), out (q,) int64."""
+    q, n = xs.shape
+    for i in range(q):
+        for k in range(bb.shape[0]):
+            boxed = True
+            for c in range(n):
+                if xs[i, c] < bb[k, 0, c] or xs[i, c] > bb[k, 1, c]:
+                    boxed = False
+                    break
+            if boxed and _rows_hold(A, b, offs[k], offs[k + 1], xs[i], eps):
+                out[i] = k
+                break
+
+
+@numba.njit(cache=True)
+def _rows_hold(A, b, start, stop, x, eps):
+    """Whether rows ``start:stop`` of ``A θ̃ ≤ b + eps`` hold at ``x`` (n,). (Plain sums, not
+    numpy's products: the answers are the same but at a parameter within rounding of
+    ``eps``.)"""
+    n = x.shape[0]
+    for row in range(start, stop):
+        s = 0.0
+        for c in range(n):
+            s += A[row, c] * x[c]
+        if s > b[row] + eps:
+            return False
+    return True

@@ -98,13 +98,26 @@ def _held_by(fin, xs, ks, eps, compiled=False):
     return out
 
 
-def _held(fin, bb, x, eps):
-    """The region of ``fin`` that holds the scaled parameter ``x`` among those whose bounding
-    box (``bb``, shape (regions, 2, n)) holds it; -1 if none."""
-    for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
-        if _holds(fin, j, x, eps):
-            return int(j)
-    return -1
+def _held(fin, bb, xs, eps, compiled=False):
+    """For each scaled parameter of ``xs`` (q, n), the lowest region of ``fin`` that holds it
+    among those whose bounding box (``bb``, shape (regions, 2, n)) holds it; -1 if none
+    (compiled as in :func:`_near_held`: on the sliver partitions a parameter lies in the
+    bounding boxes of a third of the regions, ~1,700 rows' tests a parameter, which in numpy
+    took 4.4 s of an 80 s build)."""
+    out = np.full(len(xs), -1, dtype=np.int64)
+    if compiled and len(fin.r) >= _COMPILED_MIN:
+        from dipctl.mpqp.kernels import _held_in_boxes
+
+        A, b, offs = fin.stacked()
+        _held_in_boxes(np.ascontiguousarray(xs), np.ascontiguousarray(bb), A, b, offs,
+                       float(eps), out)
+        return out
+    for i, x in enumerate(xs):
+        for j in np.flatnonzero(np.all((bb[:, 0] <= x) & (x <= bb[:, 1]), axis=1)):
+            if _holds(fin, j, x, eps):
+                out[i] = j
+                break
+    return out
 
 
 def _holds(fin, k, x, eps):

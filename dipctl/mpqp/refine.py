@@ -239,8 +239,8 @@ class _Measure:
         self.deadline = deadline  # (time.perf_counter() seconds, or None)
         self.local_tol = tol * _LOCAL_TOL
         self.tried = set()  # candidates evaluated at the local tolerance
-        self.B, self.b = outer
         n = nrm.E.shape[1]
+        self.outer = _Screened(*outer, n)
         self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
         # Reference points with the region that holds them, for _near_held: every region's
         # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
@@ -275,7 +275,7 @@ class _Measure:
         self.drawn += len(th)
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
-        th = th[np.all(th @ self.B.T <= self.b + _OUTER_EPS, axis=1)]
+        th = th[self.outer.holds(th)]
         # Early on most samples lie in the region of a sample seen before nearby: tested first
         # (no QP), until that finds too few to pay for itself (see _NEAR_MIN_HITS).
         where = np.full(len(th), -1, dtype=np.int64)
@@ -300,9 +300,7 @@ class _Measure:
                                          dtype=np.int64), LOCATE_EPS, compiled=True)
         lost = np.flatnonzero(got < 0)
         if len(lost):
-            bb = fin.bboxes()
-            for j in lost:
-                got[j] = _held(fin, bb, xs[j], LOCATE_EPS)
+            got[lost] = _held(fin, fin.bboxes(), xs[lost], LOCATE_EPS, compiled=True)
         feasible += len(feas)
         for i, x, k in zip(feas, xs, got, strict=True):
             if k < 0:
@@ -384,6 +382,38 @@ class _Measure:
 _OUTER_EPS = 1e-7
 #: How far beyond a border facet the one QP that confirms it is solved (scaled units).
 _OUTER_STEP = 1e-6
+
+
+#: Rows of the outer bound tried on every sample first (see _Screened), at most.
+_SCREEN_MAX = 64
+
+
+class _Screened:
+    """The outer bound ``B θ̃ ≤ b + _OUTER_EPS`` (:func:`_outer`), tested on a batch of samples
+    in two stages with the same answers: first the few rows that, on a fixed sample of the
+    box, reject every sample some row rejects (picked greedily, the row rejecting most of
+    those left first), then every row on the samples that pass. On both-constraints-case1
+    the bound has 1,124 rows, of which 20 reject all that the bound rejects (72 % of the box):
+    4 ms a batch instead of 25 ms, in the build's own process while the workers wait."""
+
+    def __init__(self, B, b, n):
+        self.Bt, self.b = np.ascontiguousarray(B.T), b + _OUTER_EPS  # (n, k), (k,)
+        th = np.random.default_rng(16).uniform(-1.0, 1.0, size=(4096, n))
+        out = th @ self.Bt > self.b  # (samples, rows): which rows reject which samples
+        left = out.any(axis=1)
+        first = []
+        while left.any() and len(first) < _SCREEN_MAX:
+            j = int(np.argmax(out[left].sum(axis=0)))
+            first.append(j)
+            left &= ~out[:, j]
+        self.first_t, self.first_b = self.Bt[:, first], self.b[first]
+
+    def holds(self, th):
+        """(q,) bool: whether each sample of ``th`` (q, n) meets every row."""
+        out = np.zeros(len(th), dtype=bool)
+        keep = np.flatnonzero(np.all(th @ self.first_t <= self.first_b, axis=1))
+        out[keep[np.all(th[keep] @ self.Bt <= self.b, axis=1)]] = True
+        return out
 
 
 def _outer(boundary, counter, n):
