@@ -32,6 +32,9 @@ class _Pool:
     #: at a time (a batch's misses and their neighbours: nearly every round below 256 near a
     #: 99.99 % target), and ran on one core.
     MIN_STARTED = 4
+    #: Items per chunk sent to a forked worker at most (unless ``cheap``, see :meth:`map`): the
+    #: round's last chunks must not keep one worker busy while the other waits.
+    CHUNK_MAX = 32
     #: Items per Dask task at most (a task costs a few ms on the scheduler and the network:
     #: about a hundred candidates' work; fewer, larger tasks balance worse at a round's end).
     DASK_CHUNK = 512
@@ -65,12 +68,17 @@ class _Pool:
     #: While waiting for a worker's result, ``on_wait`` is called this often (s).
     WAIT_TICK = 0.2
 
-    def map(self, fn, items, on_wait=None):
+    def map(self, fn, items, on_wait=None, cheap=False):
         """``map(fn, items)`` in order, in the workers when the batch is large enough.
 
         ``on_wait()`` is called every :attr:`WAIT_TICK` s while the next result is awaited: a
         chunk of large tasks can take seconds, and the caller's time limit (which raises out of
         ``on_wait``, and the pool is then terminated) must not wait for it.
+
+        ``cheap``: the items are light (a QP each, ~20 µs), so the forked pool sends them in
+        about 4 chunks per worker, not in chunks of at most 32 (:attr:`CHUNK_MAX`): a chunk's
+        round trip costs ~0.3 ms. 2,460 of the refinement's QPs took 42-50 ms on 2 workers
+        in chunks of 32 (49 ms in-process), 26-32 ms in 8 chunks.
         """
         if self.executor is not None:
             if len(items) < self.MIN_BATCH:
@@ -83,7 +91,9 @@ class _Pool:
 
         if self.pool is None:
             self.pool = multiprocessing.get_context("fork").Pool(self.workers)
-        size = max(1, min(32, len(items) // (4 * self.workers)))
+        size = max(1, len(items) // (4 * self.workers))
+        if not cheap:
+            size = min(self.CHUNK_MAX, size)
         # Chunks are sent as single items: Pool.imap with chunksize > 1 returns a plain
         # generator, whose next() cannot time out.
         chunks = [(fn, items[i : i + size]) for i in range(0, len(items), size)]

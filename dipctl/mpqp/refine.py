@@ -285,7 +285,7 @@ class _Measure:
         ask = th[where < 0]
         self.qp_samples += len(ask)
         masks = []
-        for mask, lps, qps in self.pool.map(_step_active_set, ask, self.check):
+        for mask, lps, qps in self.pool.map(_step_active_set, ask, self.check, cheap=True):
             self.check()
             self.counter.lps += lps
             self.counter.qps += qps

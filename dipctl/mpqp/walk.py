@@ -152,7 +152,8 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
             state["steps"] += 1
             points.extend(np.clip(pt + delta * dr, -1.0, 1.0) for delta in steps)
         deferred = waiting
-        stepped = pool.map(_step_active_set, points, lambda nxt=nxt: check_limits(len(nxt)))
+        stepped = pool.map(_step_active_set, points, lambda nxt=nxt: check_limits(len(nxt)),
+                           cheap=True)
         for th, (mask, lps, qps) in zip(points, stepped, strict=True):
             counter.lps += lps
             counter.qps += qps
