@@ -74,7 +74,7 @@ def locate_all(A, b, offsets, theta, tol=LOCATE_EPS):
     # Points by rows, each region's rows contiguous (_worst_slacks): θ Aᵀ is ~4x faster than
     # A θᵀ through BLAS on these shapes (few columns), and the per-region minimum runs along
     # memory. The slacks are the same bits as A θᵀ's (checked on 250 to 185,746 rows).
-    At = np.ascontiguousarray(A.T)
+    At = A.T  # (a view: BLAS takes it transposed; a copy costs more than the product)
     for s in range(0, n, block):
         out[s : s + block] = choose_region(_worst_slacks(At, b, starts, theta[s : s + block]),
                                            tol)
@@ -83,7 +83,7 @@ def locate_all(A, b, offsets, theta, tol=LOCATE_EPS):
 
 def _worst_slacks(At, b, starts, theta):
     """The smallest slack ``b - A θ`` of each region at each point, (n_regions, k), from
-    ``At`` = Aᵀ (ntheta, rows) contiguous, ``b`` (rows,), the regions' first rows ``starts``
+    ``At`` = Aᵀ (ntheta, rows), ``b`` (rows,), the regions' first rows ``starts``
     (n_regions,) and ``theta`` (k, ntheta)."""
     slack = theta @ At  # (k, rows)
     np.subtract(b, slack, out=slack)
@@ -252,7 +252,7 @@ class SearchTree:
             rows = np.concatenate([np.arange(offsets[r], offsets[r + 1]) for r in cand])
             counts = offsets[cand + 1] - offsets[cand]
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            At, br = np.ascontiguousarray(A[rows].T), b[rows]
+            At, br = A[rows].T, b[rows]
             # Points in chunks: a leaf of a sliver partition can hold thousands of regions'
             # rows, and (rows x points) slacks must stay within _BLOCK_ENTRIES.
             step = max(1, _BLOCK_ENTRIES // len(rows))

@@ -38,7 +38,7 @@ def _qp_active_set(nrm, theta_s, counter):
 
     ``theta_s`` (nθ,). Returns the sorted list of active kept-row indices, or None where the QP
     is infeasible. The walk asks this at every facet it steps over (~30,000 times on the
-    both-constraints problem), in this process's workspace (:func:`_qp_workspace`)."""
+    both-constraints problem), in this thread's workspace (:func:`_qp_workspace`)."""
     m, nz = nrm.M.shape
     counter.qps += 1
     if m == 0:
