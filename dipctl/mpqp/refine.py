@@ -399,7 +399,9 @@ class _Screened:
     def __init__(self, B, b, n):
         self.Bt, self.b = np.ascontiguousarray(B.T), b + _OUTER_EPS  # (n, k), (k,)
         th = np.random.default_rng(16).uniform(-1.0, 1.0, size=(4096, n))
-        out = th @ self.Bt > self.b  # (samples, rows): which rows reject which samples
+        # (samples, rows): which rows reject which samples; the products a few hundred
+        # samples at a time (all at once they took 37 MB on both-constraints-case1)
+        out = np.concatenate([th[i : i + 512] @ self.Bt > self.b for i in range(0, 4096, 512)])
         left = out.any(axis=1)
         first = []
         while left.any() and len(first) < _SCREEN_MAX:
