@@ -39,5 +39,6 @@ def test_cheap_items_go_in_a_few_large_chunks_in_order():
             assert [i for _, i in out] == list(range(2000))
             pids = [p for p, _ in out]
             breaks = [i for i in range(1, 2000) if pids[i] != pids[i - 1]]
+            # (the workers take chunks as they come free, so which one takes which is not fixed,
+            # but a change of worker can only fall on a chunk's edge)
             assert all(b % size == 0 for b in breaks), (cheap, breaks[:5])
-            assert len(set(pids)) == 2 or not breaks

@@ -418,7 +418,7 @@ def test_the_outer_bound_screened_in_two_stages_gives_the_full_tests_answers():
     want = np.all(th @ B.T <= b + _OUTER_EPS, axis=1)
     assert 0.001 < want.mean() < 0.5
     np.testing.assert_array_equal(screened.holds(th), want)
-    # (a sample just inside and just outside one row, within the tolerance and beyond it)
+    # (two samples on either side of one row's threshold, b + _OUTER_EPS)
     x = B[0] * (b[0] + 0.5 * _OUTER_EPS)
     y = B[0] * (b[0] + 2.0 * _OUTER_EPS)
     assert screened.holds(np.array([x, y])).tolist() == np.all(
