@@ -162,17 +162,16 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
     alive[k - n :] = bbox[0] <= -1.0 + _REDUNDANCY_SLOP
     Rm, rm = Rn[alive], rn[alive]
     # (the box's own rows have no neighbour to step to: their exits are never used)
+    checked = None
     if exits:
-        exits = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
-                               slack[alive], src[alive] >= 0, moved[alive])
-    else:
-        exits = None
+        checked = _checked_exits(Rm, rm, ex_pt[alive], ex_dir[alive], ex_reach[alive], cc,
+                                 slack[alive], src[alive] >= 0, moved[alive])
     if rad < 1e-5:
         # daqp's LP can be off by a few 1e-7 on thin slabs: re-solve accurately (a tight
         # proximal stopping rule, HiGHS if that fails), keep the larger (both are lower bounds
         # up to their feasibility tolerances).
         cc, rad = _refine_radius(Rm, rm, n, counter, cc, rad)
-    return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), exits
+    return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), checked
 
 
 def _pair_redundant(A, a, B, b, bb_c, bb_h):

@@ -3,7 +3,7 @@ partition holds each sampled parameter, tried among the regions of its nearest r
 points (:func:`_near_held`, before any QP), in the region of its optimal active set
 (:func:`_held_by`, after its QP), or among those whose bounding box holds it (:func:`_held`).
 
-Both tests are strict (a region's own rows, within ``eps``), so a parameter given a region here
+Every test is strict (a region's own rows, within ``eps``), so a parameter given a region here
 is covered and feasible with no QP; one given none gets its QP.
 """
 
