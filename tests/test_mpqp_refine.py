@@ -227,11 +227,16 @@ def test_the_confirmations_lower_bound_is_clopper_pearson():
 class _FakeMeasure:
     """Batches of 1,000 feasible parameters with the given misses each (one active set)."""
 
+    near = True  # (so that no batch is started ahead: each one pops its misses when started)
+
     def __init__(self, misses):
         self.misses, self.fin = list(misses), type("F", (), {"r": []})()
 
-    def batch(self, th):
-        m = self.misses.pop(0)
+    def start(self, th):
+        return th, self.misses.pop(0)
+
+    def finish(self, started):
+        th, m = started
         return 1000, ({7: [th[0]] * m} if m else {})
 
 
@@ -300,15 +305,15 @@ def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
     W = np.array([0.0, w, 3.0 * w])
     S = np.array([[-1.0], [-2.0], [-3.0]])
     lo, hi = np.array([-1.0]), np.array([1.0])
-    real, first = refine._Measure.batch, []
+    real, first = refine._Measure.finish, []
 
-    def one_mask_only(self, th):
-        feasible, missed = real(self, th)
+    def one_mask_only(self, started):
+        feasible, missed = real(self, started)
         if missed and not first:
             first.append(next(iter(missed)))
         return feasible, {mk: xs for mk, xs in missed.items() if mk in first}
 
-    monkeypatch.setattr(refine._Measure, "batch", one_mask_only)
+    monkeypatch.setattr(refine._Measure, "finish", one_mask_only)
     part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999,
                       time_limit=5.0)
     assert part.n_regions == 4 and part.stats["coverage_met"]
@@ -335,8 +340,8 @@ def test_a_feasible_set_of_no_volume_stops_the_search(monkeypatch):
     # the search must still end, saying the target was not met, instead of drawing forever.
     import dipctl.mpqp.refine as refine
 
-    monkeypatch.setattr(refine._Measure, "batch", lambda self, th: (
-        setattr(self, "drawn", self.drawn + len(th)), (0, {}))[1])
+    monkeypatch.setattr(refine._Measure, "finish", lambda self, started: (
+        setattr(self, "drawn", self.drawn + started[0]), (0, {}))[1])
     H, F, G, W, S, lo, hi = _problem()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -399,6 +404,68 @@ def test_the_nearest_reference_test_stops_when_it_finds_too_few(monkeypatch):
         np.testing.assert_array_equal(got.A, want.A)
         np.testing.assert_array_equal(got.law_g, want.law_g)
         assert got.stats["coverage_met"] and got.stats["refine_samples"] == batches * refine._BATCH
+
+
+@pytest.mark.parametrize("near_stays", [True, False])
+def test_the_next_batch_is_started_before_this_one_is_finished_once_near_is_off(near_stays):
+    # While the nearest-reference test is on, a batch's start reads the regions, so it must
+    # wait for the last batch's seeding; once it is off, the next batch is started first (its
+    # QPs then run while this one is tested and seeded). The parameters are drawn in order.
+    from dipctl.mpqp import refine
+
+    events = []
+
+    class Fake:
+        near = True
+
+        def start(self, th):
+            events.append(("start", th[0, 0]))
+            self.near = near_stays  # (the rule decides on the first batch)
+            return th
+
+        def finish(self, th):
+            events.append(("finish", th[0, 0]))
+            return 0, {}
+
+    batches = refine._batches(Fake(), np.random.default_rng(5), 2)
+    for _ in range(3):
+        next(batches)
+        events.append(("seed", None))
+    draws = np.random.default_rng(5).uniform(-1.0, 1.0, size=(4 * refine._BATCH, 2))
+    t = [draws[i * refine._BATCH, 0] for i in range(4)]
+    if near_stays:
+        want = [("start", t[0]), ("finish", t[0]), ("seed", None), ("start", t[1]),
+                ("finish", t[1]), ("seed", None), ("start", t[2]), ("finish", t[2]),
+                ("seed", None)]
+    else:
+        want = [("start", t[0]), ("start", t[1]), ("finish", t[0]), ("seed", None),
+                ("start", t[2]), ("finish", t[1]), ("seed", None), ("start", t[3]),
+                ("finish", t[2]), ("seed", None)]
+    assert events == want
+
+
+def test_batches_started_ahead_build_the_same_partition_in_the_workers(monkeypatch):
+    # The same build with every batch started only after the last one's seeding: the same
+    # regions, and the same counts (a batch started ahead and never finished is not drawn).
+    # The nearest-reference test is switched off after the first batch (it finds every
+    # sample here), so that the later batches are started ahead and their QPs go to the pool.
+    from dipctl.mpqp import refine
+
+    monkeypatch.setattr(refine, "_NEAR_MIN_HITS", 2.0)
+    H, F, G, W, S, lo, hi = _problem(1.9e-3)
+    got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.9999)
+
+    def one_at_a_time(meas, rng, n):
+        while True:
+            yield meas.finish(meas.start(rng.uniform(-1.0, 1.0, size=(refine._BATCH, n))))
+
+    monkeypatch.setattr(refine, "_batches", one_at_a_time)
+    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.9999)
+    assert got.stats["workers"] == 2 and got.stats["refine_confirmations"] >= 1
+    for name in ("A", "b", "offsets", "law_F", "law_g"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    for key in ("refine_samples", "refine_qp_samples", "qps", "coverage_estimate"):
+        assert got.stats[key] == want.stats[key]
 
 
 def test_the_outer_bound_screened_in_two_stages_gives_the_full_tests_answers():

@@ -46,7 +46,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     """Seed regions from uncovered sampled parameters until the coverage ``target`` is met.
 
     Two kinds of batch of ``_BATCH`` uniform parameters of the scaled box, each measured by
-    :meth:`_Measure.batch` (one QP per parameter, in ``pool``'s workers, unless the walk's
+    :func:`_batches` (one QP per parameter, in ``pool``'s workers, unless the walk's
     border facets or a nearby region settle it):
 
     - the *search* (seeded by ``seed``; a stream of its own, independent of the repair samples
@@ -101,9 +101,10 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
             return "max_regions"
         return None
 
+    search = _batches(meas, rng, n)
     while stopped is None:
         try:
-            feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+            feasible, missed = next(search)
             misses = sum(len(xs) for xs in missed.values())
             added = meas.seed(missed)
             history.append((feasible, misses, added))
@@ -162,12 +163,12 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
     pass more likely, so it does not weaken the bound), or at a limit.
 
     Returns (feasible, misses, {mask: [missed parameters]}, "met" or a limit's name or None)."""
-    rng = np.random.default_rng([int(seed), 15, int(k)])
+    batches = _batches(meas, np.random.default_rng([int(seed), 15, int(k)]), n)
     f = m_ = 0
     missed_all = {}
     while True:
         try:
-            feasible, missed = meas.batch(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+            feasible, missed = next(batches)
         except _Stop:  # (the frozen partition's share so far is still an honest measurement)
             return f, m_, missed_all, "time_limit"
         f += feasible
@@ -182,6 +183,24 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
         hit = limit_hit()
         if hit:
             return f, m_, missed_all, hit
+
+
+def _batches(meas, rng, n):
+    """(feasible, {mask: [missed parameters]}) of one batch of ``_BATCH`` uniform parameters
+    of ``rng`` after another (:meth:`_Measure.start`, :meth:`_Measure.finish`), without end.
+
+    Once the nearest-reference test is off, starting a batch no longer depends on the regions,
+    so the next one is started before this one is finished and returned: its QPs run in the
+    workers while the build's own process tests this batch's samples against the regions and
+    seeds its misses (which it did while the workers waited). The parameters are drawn in the
+    same order, each batch is finished against the regions as they are then, so the answers,
+    and the partition, are the same; only when the QPs run changes. A batch started ahead and
+    never finished (the last) is not counted as drawn."""
+    ahead = None
+    while True:
+        now = ahead if ahead is not None else meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        ahead = None if meas.near else meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        yield meas.finish(now)
 
 
 #: The local tolerance of the step from a seeded region (:meth:`_Measure.seed`), relative to
@@ -264,15 +283,19 @@ class _Measure:
             self.ref_x = np.concatenate([self.ref_x, xs])[-_REF_MAX:]
             self.ref_k = np.concatenate([self.ref_k, ks])[-_REF_MAX:]
 
-    def batch(self, th):
-        """Measure the scaled parameters ``th`` (q, n): infeasible ones (a parameter-only row
-        fails, beyond the walk's border facets (:func:`_outer`), or the QP says so) do not
-        count; a feasible one is covered when the region of its optimal active set (or,
-        failing that, any region) holds it. Returns (feasible, {mask: [missed parameters]})."""
+    def start(self, th):
+        """Begin measuring the scaled parameters ``th`` (q, n): the filters below, then the QPs
+        of those left sent to the workers, which begin at once (a forked pool: see
+        :meth:`_Pool.map <dipctl.mpqp.pool._Pool.map>`). :meth:`finish` takes the results.
+
+        Once the nearest-reference test is off (see _NEAR_MIN_HITS) nothing here depends on
+        the regions, so the next batch can be started before this one's misses are seeded:
+        its QPs then run while the build's own process tests and seeds (see :func:`_batches`).
+        Returns what :meth:`finish` needs."""
         from dipctl.regions import LOCATE_EPS
 
         nrm, fin = self.nrm, self.fin
-        self.drawn += len(th)
+        drawn = len(th)
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
         th = th[self.outer.holds(th)]
@@ -283,9 +306,22 @@ class _Measure:
             where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
             self.near = len(th) == 0 or np.mean(where >= 0) >= _NEAR_MIN_HITS
         ask = th[where < 0]
+        return drawn, where, ask, self.pool.map(_step_active_set, ask, self.check, cheap=True)
+
+    def finish(self, started):
+        """Measure a batch begun by :meth:`start`: infeasible parameters (a parameter-only row
+        fails, beyond the walk's border facets (:func:`_outer`), or the QP says so) do not
+        count; a feasible one is covered when the region of its optimal active set (or,
+        failing that, any region) holds it. Returns (feasible, {mask: [missed parameters]})."""
+        from dipctl.regions import LOCATE_EPS
+
+        fin = self.fin
+        drawn, where, ask, results = started
+        # (counted here, not in start: a batch started ahead and never finished is not drawn)
+        self.drawn += drawn
         self.qp_samples += len(ask)
         masks = []
-        for mask, lps, qps in self.pool.map(_step_active_set, ask, self.check, cheap=True):
+        for mask, lps, qps in results:
             self.check()
             self.counter.lps += lps
             self.counter.qps += qps
