@@ -468,27 +468,41 @@ def test_batches_started_ahead_build_the_same_partition_in_the_workers(monkeypat
         assert got.stats[key] == want.stats[key]
 
 
-def test_the_outer_bound_screened_in_two_stages_gives_the_full_tests_answers():
-    # Random supporting rows of a ball, many nearly redundant: the first stage's few rows
-    # reject what the bound rejects on its own sample, the second tests every row; the
-    # answers are the full product's on fresh samples, and on no rows at all.
-    from dipctl.mpqp.refine import _OUTER_EPS, _Screened
+@pytest.mark.parametrize("planes", ["ball", "few"])
+def test_the_screened_outer_bound_rejects_only_what_the_bound_rejects(planes):
+    # "ball": random supporting rows of a ball, many nearly redundant, too many for a few to
+    # stand for: every row is tested too, and the answers are the full product's. "few": six
+    # planes each cut 150 times to rounding (as the walk's border facets: one plane, many
+    # regions): a few rows stand for all. Either way no sample that meets every row may be
+    # rejected (that would lose a feasible sample), and of those the bound rejects few may
+    # pass (each costs a QP); no rows at all reject nothing.
+    from dipctl.mpqp.refine import _OUTER_EPS, _SCREEN_MAX, _Screened
 
     rng = np.random.default_rng(8)
     n = 5
-    B = rng.standard_normal((900, n))
+    if planes == "ball":
+        B = rng.standard_normal((900, n))
+        b = rng.uniform(0.6, 0.9, len(B))
+    else:
+        B = np.repeat(rng.standard_normal((6, n)), 150, axis=0)
+        B += 1e-3 * rng.standard_normal(B.shape)
+        b = np.repeat(rng.uniform(0.3, 0.5, 6), 150) + rng.uniform(0.0, 1e-3, len(B))
     B /= np.linalg.norm(B, axis=1, keepdims=True)
-    b = rng.uniform(0.6, 0.9, len(B))
     screened = _Screened(B, b, n)
-    assert 0 < screened.first_b.size < 64
-    th = rng.uniform(-1.0, 1.0, size=(20000, n))
+    assert 0 < screened.b.size <= _SCREEN_MAX
+    assert (screened.rest is None) == (planes == "few")
+    th = rng.uniform(-1.0, 1.0, size=(200000, n))
     want = np.all(th @ B.T <= b + _OUTER_EPS, axis=1)
+    got = screened.holds(th)
     assert 0.001 < want.mean() < 0.5
-    np.testing.assert_array_equal(screened.holds(th), want)
-    # (two samples on either side of one row's threshold, b + _OUTER_EPS)
+    assert got[want].all()
+    if planes == "ball":
+        np.testing.assert_array_equal(got, want)
+    else:
+        assert 0 < (got & ~want).sum() < 0.01 * want.sum()
+    # (one row: two samples on either side of its threshold, b + _OUTER_EPS)
     x = B[0] * (b[0] + 0.5 * _OUTER_EPS)
     y = B[0] * (b[0] + 2.0 * _OUTER_EPS)
-    assert screened.holds(np.array([x, y])).tolist() == np.all(
-        np.array([x, y]) @ B.T <= b + _OUTER_EPS, axis=1).tolist()
+    assert _Screened(B[:1], b[:1], n).holds(np.array([x, y])).tolist() == [True, False]
     empty = _Screened(np.zeros((0, n)), np.zeros(0), n)
     assert empty.holds(th).all()

@@ -420,37 +420,57 @@ _OUTER_EPS = 1e-7
 _OUTER_STEP = 1e-6
 
 
-#: Rows of the outer bound tried on every sample first (see _Screened), at most.
+#: The outer bound's rows that every sample is tested against, at most (see _Screened).
 _SCREEN_MAX = 64
+#: The sizes of the fixed samples of the box they are picked on, in turn (see _Screened).
+_SCREEN_SAMPLES = (4096, 16384, 65536)
+#: The share of the samples they let through that the other rows reject above which the
+#: others are tested too (see _Screened).
+_SCREEN_LEAK = 0.01
 
 
 class _Screened:
-    """The outer bound ``B θ̃ ≤ b + _OUTER_EPS`` (:func:`_outer`), tested on a batch of samples
-    in two stages with the same answers: first the few rows that, on a fixed sample of the
-    box, reject every sample some row rejects (picked greedily, the row rejecting most of
-    those left first), then every row on the samples that pass. On both-constraints-case1
-    the bound has 1,124 rows, of which 20 reject all that the bound rejects (72 % of the box):
-    4 ms a batch instead of 25 ms, in the build's own process while the workers wait."""
+    """The outer bound ``B θ̃ ≤ b + _OUTER_EPS`` (:func:`_outer`) as the samples are tested
+    against it: first a few of its rows, which on fixed samples of the box reject nearly
+    every sample that some row rejects, picked greedily (the row rejecting most of those
+    left first) on a sample of 4,096, then on larger fresh ones, of which only the samples
+    the rows picked so far let through are tested (a bounded product: _SCREEN_SAMPLES).
+
+    Any subset of the rows is an outer bound too: a sample the few let through beyond the
+    bound only gets the QP that then says it is infeasible, so it is not counted, and the
+    partition is the same. So the other rows are tested too (on the samples the few let
+    through: the same answers as every row) only where the few let through more than
+    _SCREEN_LEAK of them that the others reject, on the largest fixed sample. On
+    both-constraints-case1 the bound has 1,124 rows; 46 of them let through 0.14 % more than
+    all of them (3 QPs a batch), at ~1 ms a batch against ~4 ms for testing every row after
+    the first 13 (and ~25 ms for every row on every sample), in the build's own process."""
 
     def __init__(self, B, b, n):
-        self.Bt, self.b = np.ascontiguousarray(B.T), b + _OUTER_EPS  # (n, k), (k,)
-        th = np.random.default_rng(16).uniform(-1.0, 1.0, size=(4096, n))
-        # (samples, rows): which rows reject which samples; the products a few hundred
-        # samples at a time (all at once they took 37 MB on both-constraints-case1)
-        out = np.concatenate([th[i : i + 512] @ self.Bt > self.b for i in range(0, 4096, 512)])
-        left = out.any(axis=1)
-        first = []
-        while left.any() and len(first) < _SCREEN_MAX:
-            j = int(np.argmax(out[left].sum(axis=0)))
-            first.append(j)
-            left &= ~out[:, j]
-        self.first_t, self.first_b = self.Bt[:, first], self.b[first]
+        b = b + _OUTER_EPS
+        rng = np.random.default_rng(16)
+        picked, leak = [], 0.0
+        for size in _SCREEN_SAMPLES:
+            th = rng.uniform(-1.0, 1.0, size=(size, n))
+            th = th[np.all(th @ B[picked].T <= b[picked], axis=1)]
+            # (samples, rows): which rows reject which samples; the products a few hundred
+            # samples at a time (4,096 at once took 37 MB on both-constraints-case1)
+            out = np.concatenate([th[i : i + 512] @ B.T > b for i in range(0, len(th), 512)]
+                                 + [np.zeros((0, len(b)), dtype=bool)])
+            left = out.any(axis=1)
+            while left.any() and len(picked) < _SCREEN_MAX:
+                j = int(np.argmax(out[left].sum(axis=0)))
+                picked.append(j)
+                left &= ~out[:, j]
+            leak = left.sum() / max(1, len(th) - (out.any(axis=1) & ~left).sum())
+        self.Bt, self.b = np.ascontiguousarray(B[picked].T), b[picked]  # (n, k), (k,)
+        self.rest = (np.ascontiguousarray(B.T), b) if leak > _SCREEN_LEAK else None
 
     def holds(self, th):
-        """(q,) bool: whether each sample of ``th`` (q, n) meets every row."""
-        out = np.zeros(len(th), dtype=bool)
-        keep = np.flatnonzero(np.all(th @ self.first_t <= self.first_b, axis=1))
-        out[keep[np.all(th[keep] @ self.Bt <= self.b, axis=1)]] = True
+        """(q,) bool: whether each sample of ``th`` (q, n) meets the rows tested."""
+        out = np.all(th @ self.Bt <= self.b, axis=1)
+        if self.rest is not None:
+            keep = np.flatnonzero(out)
+            out[keep] = np.all(th[keep] @ self.rest[0] <= self.rest[1], axis=1)
         return out
 
 
