@@ -358,13 +358,13 @@ def test_the_time_limit_stops_a_batch_midway(monkeypatch):
 
     import dipctl.mpqp.refine as refine
 
-    real = refine._step_active_set
+    real = refine._step_active_masks
 
-    def slow(point):
-        time.sleep(1e-3)
-        return real(point)
+    def slow(points):
+        time.sleep(1e-3 * len(points))
+        return real(points)
 
-    monkeypatch.setattr(refine, "_step_active_set", slow)
+    monkeypatch.setattr(refine, "_step_active_masks", slow)
     monkeypatch.setattr(refine, "_near_held", lambda fin, th, *a, **k: np.full(len(th), -1))
     H, F, G, W, S, lo, hi = _problem()
     t0 = time.perf_counter()

@@ -56,3 +56,17 @@ def test_the_workspace_answers_as_a_solve_from_scratch_in_any_order_and_thread()
     for t in threads:
         t.join()
     assert out["a"] == ref_a and out["b"] == ref_b
+
+
+def test_the_masks_of_a_batch_are_the_active_sets_of_one_solve_each():
+    # The refinement's batched form: bit i of each mask is row i of the active set, None
+    # where the QP is infeasible; the same answers as one solve each, in reverse order.
+    from dipctl.mpqp.start import _qp_active_masks
+
+    nrm = _problem("null")
+    X = np.random.default_rng(4).uniform(-1.0, 1.0, (400, nrm.E.shape[1]))
+    want = [_from_scratch(nrm, x) for x in X]
+    assert 20 < sum(r is None for r in want) < 380
+    assert any(r is not None and max(r, default=0) > 64 for r in want)  # (past one word)
+    got = _qp_active_masks(nrm, X[::-1])[::-1]
+    assert got == [None if r is None else sum(1 << i for i in r) for r in want]

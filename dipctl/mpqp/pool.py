@@ -7,9 +7,10 @@ import threading
 
 
 def _apply(job):
-    """``[fn(item) for item in chunk]`` for ``job = (fn, chunk)``, in a worker."""
-    fn, chunk = job
-    return [fn(item) for item in chunk]
+    """``[fn(item) for item in chunk]`` for ``job = (fn, chunk, batched)``, in a worker;
+    ``fn(chunk)`` if ``batched`` (see :meth:`_Pool.map`)."""
+    fn, chunk, batched = job
+    return fn(chunk) if batched else [fn(item) for item in chunk]
 
 
 class _Pool:
@@ -68,7 +69,10 @@ class _Pool:
     #: While waiting for a worker's result, ``on_wait`` is called this often (s).
     WAIT_TICK = 0.2
 
-    def map(self, fn, items, on_wait=None, cheap=False):
+    #: Items per call of a ``batched`` function in-process (see :meth:`map`).
+    BATCHED_BLOCK = 512
+
+    def map(self, fn, items, on_wait=None, cheap=False, batched=False):
         """``map(fn, items)`` in order, in the workers when the batch is large enough.
 
         ``on_wait()`` is called every :attr:`WAIT_TICK` s while the next result is awaited: a
@@ -79,14 +83,18 @@ class _Pool:
         about 4 chunks per worker, not in chunks of at most 32 (:attr:`CHUNK_MAX`): a chunk's
         round trip costs ~0.3 ms. 2,460 of the refinement's QPs took 42-50 ms on 2 workers
         in chunks of 32 (49 ms in-process), 26-32 ms in 8 chunks.
+
+        ``batched``: ``fn`` takes a list of items and returns the list of their results
+        (called on each chunk, in-process on blocks of :attr:`BATCHED_BLOCK`): for items so
+        light that a call of ``fn`` each costs as much as the work (the refinement's QPs).
         """
         if self.executor is not None:
             if len(items) < self.MIN_BATCH:
-                return map(fn, items)
-            return self._dask_map(fn, items, on_wait)
+                return self._here(fn, items, batched)
+            return self._dask_map(fn, items, on_wait, batched)
         if self.workers == 1 or len(items) < (self.MIN_BATCH if self.pool is None
                                               else self.MIN_STARTED):
-            return map(fn, items)
+            return self._here(fn, items, batched)
         import multiprocessing
 
         if self.pool is None:
@@ -96,7 +104,7 @@ class _Pool:
             size = min(self.CHUNK_MAX, size)
         # Chunks are sent as single items: Pool.imap with chunksize > 1 returns a plain
         # generator, whose next() cannot time out.
-        chunks = [(fn, items[i : i + size]) for i in range(0, len(items), size)]
+        chunks = [(fn, items[i : i + size], batched) for i in range(0, len(items), size)]
         results = self.pool.imap(_apply, chunks, chunksize=1)
 
         def ordered():
@@ -112,7 +120,15 @@ class _Pool:
 
         return ordered()
 
-    def _dask_map(self, fn, items, on_wait=None):
+    def _here(self, fn, items, batched):
+        """``map(fn, items)`` in this process, lazily (a time limit checked between results
+        stops it there)."""
+        if not batched:
+            return map(fn, items)
+        step = self.BATCHED_BLOCK
+        return (r for i in range(0, len(items), step) for r in fn(items[i : i + step]))
+
+    def _dask_map(self, fn, items, on_wait=None, batched=False):
         if self.dask is None:
             import contextlib
             import uuid
@@ -132,7 +148,7 @@ class _Pool:
         from dipctl.executor import chunk_size, chunks
 
         bounds = chunks(len(items), chunk_size(len(items), session.threads, cap=self.DASK_CHUNK))
-        args = [(task, token, fn, items[lo:hi]) for lo, hi in bounds]
+        args = [(task, token, fn, items[lo:hi], batched) for lo, hi in bounds]
 
         def describe(i):
             lo, hi = bounds[i]
@@ -152,8 +168,9 @@ _LOCK = threading.Lock()
 _BLAS = []
 
 
-def _dask_chunk(task, token, fn, items):
-    """A Dask task: ``[fn(item) for item in items]`` with ``task`` installed as ``_TASK``.
+def _dask_chunk(task, token, fn, items, batched=False):
+    """A Dask task: ``[fn(item) for item in items]`` (``fn(items)`` if ``batched``) with
+    ``task`` installed as ``_TASK``.
 
     ``task`` is the scattered problem (the worker holds it: it is not sent with each task).
     BLAS is held to one thread, as in the build's own process (small matrices).
@@ -169,4 +186,4 @@ def _dask_chunk(task, token, fn, items):
             _TASK.clear()
             _TASK.update(task)
             _INSTALLED[0] = token
-        return [fn(item) for item in items]
+        return fn(items) if batched else [fn(item) for item in items]

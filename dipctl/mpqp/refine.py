@@ -13,6 +13,7 @@ adds is one that the coverage needed, and the kept regions of the walk are untou
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import time
 
@@ -22,7 +23,7 @@ from dipctl.mpqp.candidate import _KEPT, _THIN
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
 from dipctl.mpqp.nearest import _NEAR_MIN_HITS, _REF_MAX, _held, _held_by, _near_held
 from dipctl.mpqp.symmetry import _one_of_each_pair
-from dipctl.mpqp.walk import _step_active_set, _task
+from dipctl.mpqp.walk import _step_active_masks, _step_active_set, _task
 
 #: Uniform parameters per batch (each costs one QP, ~20-50 µs; a batch is measured, then seeds).
 _BATCH = 8192
@@ -306,7 +307,8 @@ class _Measure:
             where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
             self.near = len(th) == 0 or np.mean(where >= 0) >= _NEAR_MIN_HITS
         ask = th[where < 0]
-        return drawn, where, ask, self.pool.map(_step_active_set, ask, self.check, cheap=True)
+        return drawn, where, ask, self.pool.map(_step_active_masks, ask, self.check, cheap=True,
+                                                batched=True)
 
     def finish(self, started):
         """Measure a batch begun by :meth:`start`: infeasible parameters (a parameter-only row
@@ -320,12 +322,12 @@ class _Measure:
         # (counted here, not in start: a batch started ahead and never finished is not drawn)
         self.drawn += drawn
         self.qp_samples += len(ask)
+        if self.nrm.M.shape[0]:
+            self.counter.qps += len(ask)
         masks = []
-        for mask, lps, qps in results:
-            self.check()
-            self.counter.lps += lps
-            self.counter.qps += qps
-            masks.append(mask)
+        for got in iter(lambda: list(itertools.islice(results, 256)), []):
+            self.check()  # (and while a result is awaited: see _Pool.map)
+            masks += got
         feasible = int(np.sum(where >= 0))
         missed = {}
         # A feasible one is tested against the region of its active set first (all at once),

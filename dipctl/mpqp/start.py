@@ -39,11 +39,32 @@ def _qp_active_set(nrm, theta_s, counter):
     ``theta_s`` (nθ,). Returns the sorted list of active kept-row indices, or None where the QP
     is infeasible. The walk asks this at every facet it steps over (~30,000 times on the
     both-constraints problem), in this thread's workspace (:func:`_qp_workspace`)."""
-    m, nz = nrm.M.shape
     counter.qps += 1
-    if m == 0:
+    if nrm.M.shape[0] == 0:
         return []
-    model, b, sense = _qp_workspace(nrm)
+    lam = _multipliers(nrm, theta_s, *_qp_workspace(nrm))
+    return None if lam is None else np.flatnonzero(lam > 0).tolist()
+
+
+def _qp_active_masks(nrm, points):
+    """The optimal active set at each parameter of ``points`` (q, nθ) as a bit mask over the
+    kept rows (bit i: row i), None where the QP is infeasible: :func:`_qp_active_set` without
+    its per-call overhead (~16 µs a QP instead of ~21 on both-constraints-case1; the same
+    answers), for the refinement's batches of samples."""
+    if nrm.M.shape[0] == 0:
+        return [0] * len(points)
+    ws = _qp_workspace(nrm)
+    out = []
+    for x in points:
+        lam = _multipliers(nrm, x, *ws)
+        out.append(None if lam is None else int.from_bytes(
+            np.packbits(lam > 0, bitorder="little").tobytes(), "little"))
+    return out
+
+
+def _multipliers(nrm, theta_s, model, b, sense):
+    """The least-distance QP's multipliers (m,) at ``theta_s`` in this thread's workspace
+    (``model``, ``b``, ``sense``: :func:`_qp_workspace`), or None where it is infeasible."""
     np.add(nrm.d, nrm.E @ theta_s, out=b)
     # A cold start every time (the working set cleared: the answer does not depend on what
     # this process solved before, so neither does the partition on the number of workers);
@@ -52,9 +73,7 @@ def _qp_active_set(nrm, theta_s, counter):
     sense.fill(0)
     model.update(bupper=b, sense=sense)
     _, _, flag, info = model.solve()
-    if flag != 1:
-        return None
-    return np.flatnonzero(info["lam"] > 0).tolist()
+    return info["lam"] if flag == 1 else None
 
 
 #: This thread's daqp workspace for the least-distance QP of one normalised problem (see

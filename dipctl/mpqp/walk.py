@@ -15,7 +15,7 @@ from dipctl.mpqp.cleanup import _minimal_rows
 from dipctl.mpqp.law import _affine_law
 from dipctl.mpqp.lp import _Counter
 from dipctl.mpqp.partition import BuildLimitError
-from dipctl.mpqp.start import _qp_active_set
+from dipctl.mpqp.start import _qp_active_masks, _qp_active_set
 from dipctl.mpqp.symmetry import _one_of_each_pair
 
 
@@ -28,6 +28,13 @@ def _step_active_set(point):
         return None, 0, 0  # a parameter-only constraint fails
     act = _qp_active_set(nrm, point, counter)
     return (None if act is None else sum(1 << i for i in act)), counter.lps, counter.qps
+
+
+def _step_active_masks(points):
+    """The optimal active set (bit mask) at each of ``points`` (a list or (q, n) array of θ̃
+    that meet the parameter-only rows), None where the QP is infeasible: the refinement's
+    samples, many at a call (``_Pool.map(..., batched=True)``)."""
+    return _qp_active_masks(_TASK["nrm"], points)
 
 
 #: The problem, set in each worker process (and in this one) before :func:`_task` runs.
