@@ -20,6 +20,7 @@ class _Finalised:
         self._A = np.empty((1024, n))
         self._b = np.empty(1024)
         self._offs = [0]
+        self._offs_arr = np.zeros(0, dtype=np.int64)  # (stacked(): self._offs as an array)
         self._bb = np.empty((0, 2, n))  # (bboxes(): the bounding boxes stacked, on demand)
 
     def add(self, R, r, act, bbox, centre, radius, law):
@@ -71,7 +72,12 @@ class _Finalised:
     def stacked(self):
         """(A (rows, n), b (rows,), offsets (regions + 1,) int64): every region's rows, views of
         the buffer (region k's are ``A[offsets[k]:offsets[k + 1]]``)."""
-        offs = np.asarray(self._offs, dtype=np.int64)
+        # (converted on demand, only the offsets added since the last call: a list of 16,000
+        # made into an array took 1 ms, and the refinement asks up to three times a batch)
+        if len(self._offs_arr) < len(self._offs):
+            new = np.asarray(self._offs[len(self._offs_arr):], dtype=np.int64)
+            self._offs_arr = np.concatenate([self._offs_arr, new])
+        offs = self._offs_arr
         return self._A[: offs[-1]], self._b[: offs[-1]], offs
 
     def partition(self, nrm, H, F, G, W, S, c, lower, upper, tol):
