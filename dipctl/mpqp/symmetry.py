@@ -14,7 +14,7 @@ then evaluates one candidate of each mirror pair: half the walk, half the refine
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,13 +29,19 @@ class _Mirror:
     involution, shape (m,) int64)."""
 
     perm: np.ndarray
+    #: ``perm`` as Python ints (for :meth:`mask`, called ~470,000 times on the refinement of
+    #: both-constraints-case1 to 99.99 %: half the time of indexing the array).
+    _perm: list = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_perm", [int(j) for j in self.perm])
 
     def mask(self, mask: int) -> int:
         """The active set (bit mask over the normalised rows) of the mirror region."""
-        out = 0
+        perm, out = self._perm, 0
         while mask:
             low = mask & -mask
-            out |= 1 << int(self.perm[low.bit_length() - 1])
+            out |= 1 << perm[low.bit_length() - 1]
             mask ^= low
         return out
 
