@@ -332,17 +332,19 @@ class _Measure:
         missed = {}
         # A feasible one is tested against the region of its active set first (all at once),
         # and only if that does not hold it against every region whose bounding box does.
-        feas = [i for i, mask in enumerate(masks) if mask is not None]
+        # (-2: infeasible; -1: an active set with no region yet)
+        region_of = self.region_of
+        ks = np.array([-2 if mk is None else region_of.get(mk, -1) for mk in masks],
+                      dtype=np.int64)
+        feas = np.flatnonzero(ks > -2)
         xs = ask[feas]
-        got = _held_by(fin, xs, np.array([self.region_of.get(masks[i], -1) for i in feas],
-                                         dtype=np.int64), LOCATE_EPS, compiled=True)
+        got = _held_by(fin, xs, ks[feas], LOCATE_EPS, compiled=True)
         lost = np.flatnonzero(got < 0)
         if len(lost):
             got[lost] = _held(fin, fin.bboxes(), xs[lost], LOCATE_EPS, compiled=True)
         feasible += len(feas)
-        for i, x, k in zip(feas, xs, got, strict=True):
-            if k < 0:
-                missed.setdefault(masks[i], []).append(x)
+        for i in np.flatnonzero(got < 0):
+            missed.setdefault(masks[feas[i]], []).append(xs[i])
         new_x, new_k = list(xs[got >= 0]), list(got[got >= 0])
         self._remember(new_x, new_k)
         self.feasible += feasible
