@@ -172,3 +172,76 @@ def test_the_bounding_box_holds_the_region_when_its_lps_stop_short(monkeypatch):
             lo = linprog(e, A_ub=R, b_ub=r, bounds=[(-1.0, 1.0)] * n, method="highs").fun
             hi = -linprog(-e, A_ub=R, b_ub=r, bounds=[(-1.0, 1.0)] * n, method="highs").fun
             assert box[0, j] <= lo and hi <= box[1, j]
+
+
+def test_the_lps_multipliers_bound_its_minimum_from_below():
+    # Weak duality with daqp's multipliers: never above the true minimum (HiGHS), which a
+    # drop rests on, and tight to rounding; none without a solve of the workspace.
+    from dipctl.mpqp.cleanup import _BOX_ROWS
+    from dipctl.mpqp.lp import _highs_min, _RowsLP
+
+    rng = np.random.default_rng(1)
+    n = 6
+    gaps = []
+    for _ in range(40):
+        R = rng.standard_normal((80, n))
+        R /= np.linalg.norm(R, axis=1, keepdims=True)
+        R, r = np.vstack([R, _BOX_ROWS[n]]), np.concatenate([rng.uniform(0.05, 1.0, 80),
+                                                             np.ones(2 * n)])
+        lp = _RowsLP(R, r, n, _Counter(), warm=True)
+        assert lp.dual_bound(R[0]) is None
+        for _ in range(5):
+            f = rng.standard_normal(n)
+            lp.minimise(f)
+            true = f @ _highs_min(R, r, f)
+            gaps.append(true - lp.dual_bound(f))
+            # (any multipliers give a bound, however far from the LP's: smaller ones, and
+            # negative ones, which count as 0: then it is the box's, -‖f‖₁)
+            lam = lp.lam.copy()
+            lp.lam = lam * rng.uniform(0.3, 1.0, len(lam))
+            assert lp.dual_bound(f) <= true + 1e-12
+            lp.lam = -np.ones(len(lam))
+            assert lp.dual_bound(f) == -np.abs(f).sum()
+    assert min(gaps) >= -1e-12 and max(gaps) < 1e-9
+    assert _RowsLP(R, r, n, _Counter()).dual_bound(f) is None  # (no workspace: no multipliers)
+
+
+@pytest.mark.parametrize("dual", [True, False])
+def test_a_row_redundant_by_little_more_than_the_slop_is_proved_by_the_multipliers(dual,
+                                                                                  monkeypatch):
+    # A row whose maximum is 2e-6 below its right-hand side (redundant by more than the slop,
+    # 1e-6, but within the LP's shortfall, 3e-6, of the threshold) is dropped: the LP's
+    # multipliers prove it with no accurate re-solve, or, without them, HiGHS does.
+    import daqp
+
+    import dipctl.mpqp.cleanup as cleanup
+    from dipctl.mpqp.lp import _RowsLP
+
+    monkeypatch.setattr(cleanup, "_FEW_UNDECIDED", 0)  # (minrep first: the warm workspace)
+    # (minrep calling row 1 redundant, and the facet x <= 0.5 and the box not: the rows left
+    # after the box test are those, in that order)
+    monkeypatch.setattr(daqp, "minrep", lambda A, b: np.array([0, 1] + [0] * (len(b) - 2),
+                                                              dtype=np.intc))
+    resolved = []
+    real_accurate = _RowsLP.accurate_min
+    monkeypatch.setattr(_RowsLP, "accurate_min",
+                        lambda self, f: resolved.append(f) or real_accurate(self, f))
+    if not dual:
+        monkeypatch.setattr(_RowsLP, "dual_bound", lambda self, f: None)
+    n = 2
+    rows = [[1.0, 0.0], [1.0, 1.0]]  # (not nearly parallel: the pair test does not try it)
+    rhs = [0.5, 1.5 + 2e-6 * np.sqrt(2.0)]  # (max of row 1: at (0.5, 1))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        d = rng.standard_normal(2)
+        rows.append(d / np.linalg.norm(d))
+        rhs.append(3.0 + rng.uniform(0.0, 0.1))
+    R = np.array(rows)
+    norms = np.linalg.norm(R, axis=1)
+    R, r = R / norms[:, None], np.array(rhs) / norms
+    assert 1e-6 < r[1] - _lp_max(R, r, 1, n) < 3e-6
+    counter = _Counter()
+    kept = _minimal_rows(R, r, n, counter, np.array([[-1.0, 0.0]]),
+                         _region_radius(R, r, n, counter))[2]
+    assert 0 in kept and 1 not in kept
+    assert bool(resolved) != dual

@@ -117,8 +117,13 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
         if ok and Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP:
             # daqp's maximum can fall short of the true one by ~2e-6 on thin slabs (measured
             # against HiGHS), more than the slop: within _LP_FUZZ of the threshold the row is
-            # dropped only if HiGHS agrees (~0.5 rows a region on both-constraints-case1).
+            # dropped only when proved, by the LP's multipliers (weak duality) or else by
+            # HiGHS (~1 row a region on both-constraints-case1; the multipliers prove 99 %
+            # of them, at ~5 µs against ~0.7 ms a HiGHS solve).
             if Rn[i] @ x <= rn[i] - _REDUNDANCY_SLOP - _LP_FUZZ:
+                return False
+            low = lp.dual_bound(-Rn[i])  # (a proof from daqp's multipliers, if they give one)
+            if low is not None and -low <= rn[i] - _REDUNDANCY_SLOP:
                 return False
             top = lp.accurate_min(-Rn[i])
             if top is not None and -top <= rn[i] - _REDUNDANCY_SLOP:

@@ -185,7 +185,7 @@ class _RowsLP:
 
     def __init__(self, R, r, n, counter, warm=False):
         self.R, self.r, self.n, self.counter = R, r, n, counter
-        self.model = self.pending = None
+        self.model = self.pending = self.lam = None
         if warm:
             low, sense = _lp_bounds(len(r))
             self.model = daqp.Model()
@@ -202,6 +202,7 @@ class _RowsLP:
 
     def minimise(self, f):
         """(x (n,), ok): the minimiser of f·θ̃ (a copy) and whether daqp reports an optimum."""
+        self.lam = None
         if self.model is None:
             return _lp_min(self.R, self.r, f, self.n, self.counter)
         self.counter.lps += 1
@@ -211,10 +212,22 @@ class _RowsLP:
             self.pending = None
         else:
             self.model.update(f=f)
-        x, _, flag, _ = self.model.solve()
+        x, _, flag, info = self.model.solve()
         if flag != 1:  # (from scratch, as without the workspace, before the row is kept)
             return _lp_min(self.R, self.r, f, self.n, self.counter)
+        self.lam = info["lam"]
         return np.array(x), True
+
+    def dual_bound(self, f):
+        """A proved lower bound of min f·θ̃ over the rows, or None: weak duality with the
+        multipliers λ ≥ 0 of the last :meth:`minimise` (which must have been of this ``f``, in
+        the workspace), f·θ̃ = -(Rᵀλ)·θ̃ + (f + Rᵀλ)·θ̃ ≥ -λ·r - ‖f + Rᵀλ‖₁ for every θ̃ that
+        meets the rows and lies in the box |θ̃| ≤ 1. Where daqp's minimum is within its
+        shortfall of a threshold, this often decides with no accurate re-solve."""
+        if self.lam is None:
+            return None
+        lam = np.maximum(self.lam, 0.0)
+        return float(-(lam @ self.r) - np.abs(f + lam @ self.R).sum())
 
 
 _ZEROS2 = {n: np.zeros((n, n)) for n in range(1, 64)}
