@@ -49,10 +49,10 @@ def build(p, key, limit, seen):
         seen.update(counter=counter, state=state, fin=fin)
         return explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool)
 
-    def timed_candidate(nrm, mask, tol, counter, point=None):
+    def timed_candidate(nrm, mask, tol, counter):
         lps, qps = counter.lps, counter.qps
         t = time.perf_counter()
-        status, data = candidate(nrm, mask, tol, counter, point)
+        status, data = candidate(nrm, mask, tol, counter)
         row = by_status[_STATUS_NAME[status]]
         row[0] += 1
         row[1] += time.perf_counter() - t

@@ -34,12 +34,12 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    inactive slacks define the region, and ONE always-feasible LP gives its Chebyshev radius ρ
    (negative when the region is empty: then -ρ is the least uniform relaxation that makes it
    non-empty). ρ ≥ tol: the region is **kept**; -1e-5 ≤ ρ < tol: **thin** (a sliver or a
-   lower-dimensional face; dropped and never explored from); below: empty. Most candidates of
-   the constrained problems are slivers, so a small LP over the rows tightest at a point where
-   the candidate is expected (the facet exit it was reached through) decides most of them: a
-   subset of the rows bounds the radius from above. Rows whose multiplier or slack vanishes
-   identically are decided by a lexicographic perturbation, so that exactly one of several
-   coinciding regions is kept.
+   lower-dimensional face; dropped and never explored from); below: empty. (Most candidates
+   of the constrained problems are slivers; a first small LP over the rows tightest at a point
+   of the candidate's closure, whose radius bounds the true one from above, decided too few of
+   them to pay for itself and was dropped: see docs/benchmarks.md.) Rows whose multiplier or
+   slack vanishes identically are decided by a lexicographic perturbation, so that exactly one
+   of several coinciding regions is kept.
    A kept region is cleaned up at once (redundant rows removed, see 6), and across each facet
    its neighbour is named without a solve: on λ_i = 0 the set A minus {i}; on slack_j = 0 the
    set A ∪ {j}, or when that fails LICQ a swap (A ∪ {j}) minus {k} with α_k > 0 (the ratio test

@@ -15,8 +15,6 @@ from dipctl.mpqp.tolerances import _LP_FUZZ, _TOUCH
 _EMPTY, _THIN, _KEPT, _LICQ, _LEX = 0, 1, 2, 3, 4
 _STATUS_NAME = {_EMPTY: "empty", _THIN: "thin", _KEPT: "kept", _LICQ: "licq_failures",
                 _LEX: "lex"}
-#: Rows in the small LP that decides most thin candidates (see _candidate).
-_SUBSET_ROWS = 24
 
 
 def _bits(x):
@@ -29,15 +27,19 @@ def _bits(x):
     return out
 
 
-def _candidate(nrm, mask, tol, counter, point=None):
+def _candidate(nrm, mask, tol, counter):
     """Status of the active set ``mask`` and, when kept, its region: (status, data).
 
     _LICQ: more rows than variables, or LICQ fails; _EMPTY: no parameter satisfies its region's
     inequalities, even relaxed by _TOUCH; _LEX: rejected by the lexicographic rule (another active
     set describes the same region); _THIN: non-empty but thinner than tol (dropped); _KEPT: data =
     (act, K⁻¹, R, r, ids) from :func:`~dipctl.mpqp.critical_region._region_rows` and the Chebyshev
-    ball (centre, radius) of the region. ``point`` (θ̃, optional): a point where the candidate is
-    expected, or on its boundary (see below).
+    ball (centre, radius) of the region.
+
+    One Chebyshev-ball LP over all the rows decides. (A first LP over the 24 rows tightest at a
+    point of the candidate's closure, whose radius bounds the true one from above, decided 14 %
+    of the candidates on both-constraints-case1, for ~55 µs each against ~150 µs for the whole
+    LP: a loss, and it was dropped; the build to 99.99 % took 60.0 s against 63.3 s with it.)
     """
     act = _bits(mask)
     nz = nrm.M.shape[1]
@@ -50,17 +52,6 @@ def _candidate(nrm, mask, tol, counter, point=None):
     if status == "lex":
         return _LEX, None
     n = nrm.E.shape[1]
-    if point is not None and len(r) > 4 * _SUBSET_ROWS:
-        # Most candidates are slivers. The Chebyshev radius over a subset of the rows (here
-        # those tightest at ``point``, a point of the region's closure, plus the box) bounds
-        # the true one from above, so a small one decides "thin" (or "empty") with a small
-        # LP. daqp's radius is a lower bound within _LP_FUZZ, hence the margins.
-        pick = np.argpartition(r - R @ point, _SUBSET_ROWS)[:_SUBSET_ROWS]
-        _, rad = _region_radius(R[pick], r[pick], n, counter)
-        if rad < -_TOUCH - _LP_FUZZ:
-            return _EMPTY, None
-        if -_TOUCH <= rad < tol - _LP_FUZZ:
-            return _THIN, None
     x, rad = _region_radius(R, r, n, counter)
     if tol - _LP_FUZZ <= rad < tol:
         x, rad = _refine_radius(R, r, n, counter, x, rad)

@@ -39,7 +39,7 @@ def _cover(nrm, counter, state, fin, points, check=None):
         if state["visited"].get(mask) == _KEPT:
             state["cover_missed"] += 1  # (its kept region misses the point by rounding)
             continue
-        _, status, region, lps, qps = _task((mask, th), tol=_COVER_MIN_RADIUS)
+        _, status, region, lps, qps = _task(mask, tol=_COVER_MIN_RADIUS)
         counter.lps += lps
         counter.qps += qps
         if region is None or not np.all(region[1] @ th <= region[2] + LOCATE_EPS):

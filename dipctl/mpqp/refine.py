@@ -375,7 +375,7 @@ class _Measure:
             # (the step's regions are not stepped from: their facets' neighbours are not needed)
             task = functools.partial(_task, tol=tol, facets=step == 0)
             for (mask, status, region, lps, qps), (_mk, x) in zip(
-                    self.pool.map(task, todo, self.check), todo, strict=True):
+                    self.pool.map(task, [mk for mk, _ in todo], self.check), todo, strict=True):
                 self.check()
                 self.counter.lps += lps
                 self.counter.qps += qps

@@ -41,12 +41,12 @@ def _step_active_masks(points):
 _TASK = {}
 
 
-def _task(item, tol=None, facets=True):
+def _task(mask, tol=None, facets=True):
     """Evaluate one candidate; a kept one is also cleaned up, given its law, and (unless not
     ``facets``) its facets' candidate neighbours. Pure given ``_TASK`` (so it runs the same in
     any worker).
 
-    ``item`` = (mask, point or None), see :func:`~dipctl.mpqp.candidate._candidate`.
+    ``mask``: the candidate active set (a bit mask), see :func:`~dipctl.mpqp.candidate._candidate`.
 
     Returns (mask, status, region or None, lps, qps); region = (act, Rm, rm, centre, radius,
     bbox, law, facets) with facets = [(candidate masks, exit point, exit direction, reach,
@@ -55,9 +55,8 @@ def _task(item, tol=None, facets=True):
     """
     nrm, rays = _TASK["nrm"], _TASK["rays"]
     tol = _TASK["tol"] if tol is None else tol
-    mask, point = item
     counter = _Counter()
-    status, data = _candidate(nrm, mask, tol, counter, point)
+    status, data = _candidate(nrm, mask, tol, counter)
     region = None
     if status == _KEPT:
         act, Kinv, R, r, ids, ball = data
@@ -91,8 +90,7 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
     max_regions, time_limit, progress = limits
     visited = state["visited"]
     boundary = state.setdefault("boundary", [])  # (row, rhs, point) of facets on the border
-    frontier = [(mk, None) for mk in sorted({sum(1 << i for i in s) for s in seeds})
-                if mk not in visited]
+    frontier = [mk for mk in sorted({sum(1 << i for i in s) for s in seeds}) if mk not in visited]
     deferred = []  # facets waiting for their candidates' statuses
     last = time.perf_counter()
 
@@ -115,7 +113,7 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
 
     mirror = state.get("mirror")
     while frontier:
-        nxt = {}  # candidate -> a point of its closure (the first one found)
+        nxt = set()  # the candidates of the next round
         for mask, status, region, lps, qps in pool.map(_task, frontier,
                                                         lambda nxt=nxt: check_limits(len(nxt))):
             counter.lps += lps
@@ -140,7 +138,7 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                         continue
                     for cm in cands:
                         if cm not in visited:
-                            nxt.setdefault(cm, pt)
+                            nxt.add(cm)
                     if not image:  # (the mirror's facet is crossed as the mirror of this one)
                         deferred.append((cands, pt, dr, reach))
             check_limits(len(nxt))
@@ -161,17 +159,17 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
         deferred = waiting
         stepped = pool.map(_step_active_set, points, lambda nxt=nxt: check_limits(len(nxt)),
                            cheap=True)
-        for th, (mask, lps, qps) in zip(points, stepped, strict=True):
+        for mask, lps, qps in stepped:
             counter.lps += lps
             counter.qps += qps
             if mask is not None and mask not in visited:
-                nxt.setdefault(mask, th)
+                nxt.add(mask)
                 if mirror is not None:
-                    nxt.setdefault(mirror.mask(mask), -th)
+                    nxt.add(mirror.mask(mask))
             check_limits(len(nxt))
         # (of two candidates that mirror each other, the smaller mask is evaluated)
-        frontier = _one_of_each_pair(mirror, [(mk, nxt[mk]) for mk in sorted(nxt)
-                                              if mk not in visited])
+        frontier = [mk for mk, _ in _one_of_each_pair(
+            mirror, [(mk, None) for mk in sorted(nxt) if mk not in visited])]
 
 
 def _with_mirror(mirror, mask, region, visited):
