@@ -322,8 +322,7 @@ class _Measure:
         # (counted here, not in start: a batch started ahead and never finished is not drawn)
         self.drawn += drawn
         self.qp_samples += len(ask)
-        if self.nrm.M.shape[0]:
-            self.counter.qps += len(ask)
+        self.counter.qps += len(ask)  # (one QP each: they meet the parameter-only rows)
         masks = []
         for got in iter(lambda: list(itertools.islice(results, 256)), []):
             self.check()  # (and while a result is awaited: see _Pool.map)
