@@ -8,6 +8,8 @@ checked. Feasibility of a parameter is decided by the same solve.
 
 from __future__ import annotations
 
+import warnings
+
 import daqp
 import numpy as np
 import pytest
@@ -300,6 +302,33 @@ def test_degenerate_vertex_licq_failure():
     th = np.random.default_rng(2).uniform(-3, 3, (400, 2))
     np.testing.assert_allclose(part.evaluate(th), np.minimum(th, 1.0), atol=1e-12)
     assert "licq_failures" in part.stats
+
+
+def test_a_qp_basis_the_lexicographic_rule_rejects_is_pivoted_to_the_one_it_keeps():
+    # min ½‖z‖² - θ(z1 + z2/10) s.t. z1 ≤ 0, z2 ≤ 0, z1 + z2 ≤ 0, θ in [1, 2]: z = 0 with all
+    # three rows active for every θ (by hand: λ = θ (1, 1/10) on {0, 1}, θ (9/10, 1/10) on
+    # {0, 2}; {1, 2} has λ1 = -9θ/10). daqp answers {0, 1}, which the lexicographic rule
+    # rejects (row 2's slack vanishes with a negative perturbation term); the rule keeps
+    # {0, 2}, one degenerate pivot away, and no facet leads there. Without the pivot the
+    # partition was empty (coverage 0).
+    from dipctl.mpqp.candidate import _lex_alternatives
+    from dipctl.mpqp.normalise import _normalise
+
+    H, F = np.eye(2), -np.array([[1.0], [0.1]])
+    G, W, S = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.zeros(3), np.zeros((3, 1))
+    lo, hi = np.array([1.0]), np.array([2.0])
+    nrm = _normalise(H, F, G, W, S, np.zeros(2), lo, hi)
+    assert sorted(_lex_alternatives(nrm, 0b011)) == [0b101, 0b110]
+    assert _lex_alternatives(nrm, 0b101) == []  # (the basis the rule keeps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (no AccuracyWarning: the box is covered)
+        part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-6)
+    assert part.n_regions == 1 and part.stats["coverage"] == 1.0
+    assert part.stats["lex_rejected"] == 1
+    assert part.active[0].tolist() == [True, False, True]
+    th = np.linspace(1.0, 2.0, 11)[:, None]
+    np.testing.assert_array_equal(part.evaluate(th), np.zeros((11, 2)))
+    check_partition(part)
 
 
 def test_dependent_constraints_moving_vertex():

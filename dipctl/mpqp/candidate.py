@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dipctl.mpqp.critical_region import _region_rows
+from dipctl.mpqp.critical_region import _lex_row, _region_rows
 from dipctl.mpqp.licq import _licq_extends, _licq_factor
 from dipctl.mpqp.lp import _refine_radius, _region_radius
 from dipctl.mpqp.tolerances import _LP_FUZZ, _TOUCH
@@ -58,6 +58,22 @@ def _candidate(nrm, mask, tol, counter):
     if rad >= tol:
         return _KEPT, (act, Kinv, R, r, ids, (x, rad))
     return (_THIN if rad >= -_TOUCH else _EMPTY), None
+
+
+def _lex_alternatives(nrm, mask):
+    """The active sets one degenerate pivot away from ``mask``, which the lexicographic rule
+    rejected (:data:`_LEX`): across the row that decided it, as across a facet
+    (:func:`_neighbours`): A minus {i} for a multiplier λ_i that vanishes identically, for a
+    vanishing slack_j A ∪ {j}, or a swap (A ∪ {j}) minus {k} by the ratio test, the pivot of
+    the lexicographic simplex method. At a degenerate vertex the QP's own active set may be
+    one the rule rejects, while the basis it keeps is no facet away from any region: on
+    min ½‖z‖² - θ(z₁ + z₂/10) s.t. z₁ ≤ 0, z₂ ≤ 0, z₁ + z₂ ≤ 0, θ in [1, 2], daqp answers
+    {0, 1} everywhere, the rule keeps {0, 2}, and without the pivot the partition was empty.
+    [] where ``mask`` is not rejected by the rule."""
+    act = _bits(mask)
+    Kinv = _licq_factor(nrm, act) if act else None
+    code = _lex_row(nrm, act, Kinv) if (Kinv is not None or not act) else None
+    return [] if code is None else _neighbours(nrm, act, mask, code, Kinv)
 
 
 def _neighbours(nrm, act, mask, code, Kinv):

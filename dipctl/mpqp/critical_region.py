@@ -90,10 +90,33 @@ def _rows_numpy(nrm, act, Kinv):
     """:func:`_region_rows` with numpy (the reference the kernels are tested against, and the
     path of active sets of more than ``_KERNEL_MAX_ACTIVE`` rows): (R, r, status, ids)."""
     m = nrm.M.shape[0]
+    R, r, norms, const, act, inact = _affine_rows(nrm, act, Kinv)
+    status = "ok"
+    any_const = const.any()
+    if any_const:
+        if np.any(r[const] < -_ZERO_CONST):
+            return None, None, "empty", None
+        if _lex_rejecting(nrm, act, Kinv, r, const, inact) is not None:
+            status = "lex"
+        keep = ~const
+        R, r, norms = R[keep], r[keep], norms[keep]
+    inv = 1.0 / norms
+    ids = np.concatenate(
+        [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
+    )
+    return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
+
+
+def _affine_rows(nrm, act, Kinv):
+    """The rows of :func:`_rows_numpy` before the constant ones are decided and the others
+    scaled: (R (k, nθ), r (k,), their norms (k,), which are constant (k,) bool, ``act`` and the
+    inactive constraints (int64)), the multipliers first, then the slacks, then the
+    parameter-only rows."""
+    m = nrm.M.shape[0]
     na = len(act)
     n1 = nrm.E.shape[1] + 1
+    act = np.asarray(act, dtype=np.int64)
     if na:
-        act = np.asarray(act, dtype=np.int64)
         mask = np.ones(m, dtype=bool)
         mask[act] = False
         inact = np.flatnonzero(mask)
@@ -106,31 +129,40 @@ def _rows_numpy(nrm, act, Kinv):
         X = np.concatenate([-KiED, SL, nrm.TD])  # rows: value(θ̃) = X[:, :n] θ̃ + X[:, n] ≥ 0
     else:
         inact = np.arange(m)
-        MA = np.zeros((m, 0))
         X = np.concatenate([nrm.ED, nrm.TD])
     # value ≥ 0  <=>  -X[:, :n] θ̃ ≤ X[:, n].
     R = -X[:, : n1 - 1]
     r = X[:, n1 - 1]
     norms = np.sqrt(np.einsum("ij,ij->i", R, R))
     const = norms <= _ZERO_ROW * np.maximum(1.0, np.abs(r))
-    status = "ok"
-    any_const = const.any()
-    if any_const:
-        if np.any(r[const] < -_ZERO_CONST):
-            return None, None, "empty", None
-        for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
-            if pos >= m:
-                continue  # parameter-only rows never vanish (zero ones were removed)
-            if not _lex_positive(act, Kinv, nrm.MM, pos, inact[pos - na] if pos >= na else -1):
-                status = "lex"
-                break
-        keep = ~const
-        R, r, norms = R[keep], r[keep], norms[keep]
-    inv = 1.0 / norms
-    ids = np.concatenate(
-        [np.asarray(act, dtype=np.int64), m + inact, np.full(len(nrm.t), -1, dtype=np.int64)]
-    )
-    return R * inv[:, None], r * inv, status, (ids[keep] if any_const else ids)
+    return R, r, norms, const, act, inact
+
+
+def _lex_rejecting(nrm, act, Kinv, r, const, inact):
+    """Position, among the rows of :func:`_affine_rows`, of the first row that vanishes
+    identically with a negative perturbation term (the lexicographic rule then rejects the
+    active set), or None."""
+    m, na = nrm.M.shape[0], len(act)
+    for pos in np.flatnonzero(const & (np.abs(r) <= _ZERO_CONST)):
+        if pos >= m:
+            continue  # parameter-only rows never vanish (zero ones were removed)
+        if not _lex_positive(act, Kinv, nrm.MM, pos, inact[pos - na] if pos >= na else -1):
+            return int(pos)
+    return None
+
+
+def _lex_row(nrm, act, Kinv):
+    """The origin (as the ids of :func:`_region_rows`: i for λ_i, m + j for the slack of
+    constraint j) of the row for which the lexicographic rule rejects active set ``act``, or
+    None where it does not. With numpy: it is asked only of the rare rejected ones."""
+    m = nrm.M.shape[0]
+    R, r, norms, const, act, inact = _affine_rows(nrm, act, Kinv)
+    if not const.any() or np.any(r[const] < -_ZERO_CONST):
+        return None
+    pos = _lex_rejecting(nrm, act, Kinv, r, const, inact)
+    if pos is None:
+        return None
+    return int(act[pos]) if pos < len(act) else m + int(inact[pos - len(act)])
 
 
 def _lex_positive(act, Kinv, MM, pos, j):

@@ -16,8 +16,13 @@ from dipctl import regions as _regions
 #: redundancy LPs of a region share one warm-started daqp workspace, a row their maximum calls
 #: redundant by less than the LP's known shortfall is re-solved by HiGHS, and the bounding box
 #: is padded by that shortfall: a region may keep a redundant row that version 6 dropped, or
-#: the reverse (its law and its set are the same), and its bounding box is 3e-6 wider.
-ENGINE_VERSION = "7"
+#: the reverse (its law and its set are the same), and its bounding box is 3e-6 wider. 8: an
+#: active set the lexicographic rule rejects has its degenerate pivots walked to
+#: (:func:`~dipctl.mpqp.candidate._lex_alternatives`): where a QP answered only rejected
+#: bases at a degenerate vertex, version 7 missed the region the rule keeps (one problem had
+#: none at all). A partition without such a rejection (every shipped scenario's, the study's,
+#: the benchmarks') is the same as version 7's, bit for bit.
+ENGINE_VERSION = "8"
 
 
 class BuildLimitError(RuntimeError):

@@ -10,7 +10,15 @@ import time
 
 import numpy as np
 
-from dipctl.mpqp.candidate import _KEPT, _STATUS_NAME, _THIN, _candidate, _neighbours
+from dipctl.mpqp.candidate import (
+    _KEPT,
+    _LEX,
+    _STATUS_NAME,
+    _THIN,
+    _candidate,
+    _lex_alternatives,
+    _neighbours,
+)
 from dipctl.mpqp.cleanup import _minimal_rows
 from dipctl.mpqp.law import _affine_law
 from dipctl.mpqp.lp import _Counter
@@ -125,6 +133,9 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                 state["mirrored"] += image
                 visited[mk] = status
                 state[_STATUS_NAME[status]] += 1
+                if status == _LEX:
+                    # (a degenerate vertex: the basis the rule keeps is one pivot away)
+                    nxt.update(cm for cm in _lex_alternatives(nrm, mk) if cm not in visited)
                 if reg is None:
                     continue
                 act, Rm, rm, cc, rad, bbox, law, facets = reg
