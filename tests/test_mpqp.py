@@ -331,6 +331,26 @@ def test_a_qp_basis_the_lexicographic_rule_rejects_is_pivoted_to_the_one_it_keep
     check_partition(part)
 
 
+def test_the_coverage_refinement_pivots_from_a_rejected_seed(monkeypatch):
+    # The problem above with the walk's pivot switched off (its partition empty): the
+    # refinement's sampled misses all have daqp's rejected basis {0, 1}, and the pivot from
+    # that seed finds the region the rule keeps, so the target is met.
+    import dipctl.mpqp.walk as walk
+
+    monkeypatch.setattr(walk, "_lex_alternatives", lambda nrm, mask: [])
+    H, F = np.eye(2), -np.array([[1.0], [0.1]])
+    G, W, S = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.zeros(3), np.zeros((3, 1))
+    lo, hi = np.array([1.0]), np.array([2.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        walked = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-6)
+    assert walked.n_regions == 0
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-6, coverage=0.999)
+    assert part.n_regions == 1 and part.stats["coverage_met"]
+    assert part.active[0].tolist() == [True, False, True]
+    check_partition(part)
+
+
 def test_dependent_constraints_moving_vertex():
     # nz = 2, four constraints through one θ-dependent point: z1 ≤ θ1, z2 ≤ θ2,
     # z1 + z2 ≤ θ1 + θ2, z1 - z2 ≤ θ1 - θ2 (rank 2 at the vertex for every θ).

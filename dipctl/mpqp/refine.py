@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from dipctl.mpqp.candidate import _KEPT, _THIN
+from dipctl.mpqp.candidate import _KEPT, _LEX, _THIN, _lex_alternatives
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
 from dipctl.mpqp.nearest import _NEAR_MIN_HITS, _REF_MAX, _held, _held_by, _near_held
 from dipctl.mpqp.symmetry import _one_of_each_pair
@@ -387,6 +387,12 @@ class _Measure:
                     self.state["mirrored"] += image
                     if reg is None:
                         visited.setdefault(mk, status)
+                        if status == _LEX and step == 0:
+                            # (a degenerate vertex: the basis the lexicographic rule keeps is
+                            # a pivot away; tried with the step's candidates)
+                            for cm in _lex_alternatives(self.nrm, mk):
+                                if visited.get(cm) in (None, _THIN) and cm not in self.tried:
+                                    nxt.setdefault(cm, xk)
                         continue
                     if visited.get(mk) == _KEPT:
                         continue  # (a mirror image kept before)
