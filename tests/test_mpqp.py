@@ -331,7 +331,7 @@ def test_a_qp_basis_the_lexicographic_rule_rejects_is_pivoted_to_the_one_it_keep
     check_partition(part)
 
 
-def test_the_coverage_refinement_pivots_from_a_rejected_seed(monkeypatch):
+def test_the_refinement_and_the_cover_pivot_from_a_rejected_active_set(monkeypatch):
     # The problem above with the walk's pivot switched off (its partition empty): the
     # refinement's sampled misses all have daqp's rejected basis {0, 1}, and the pivot from
     # that seed finds the region the rule keeps, so the target is met.
@@ -349,6 +349,12 @@ def test_the_coverage_refinement_pivots_from_a_rejected_seed(monkeypatch):
     assert part.n_regions == 1 and part.stats["coverage_met"]
     assert part.active[0].tolist() == [True, False, True]
     check_partition(part)
+    # (and the closed-loop cover: a state given to it gets the region the rule keeps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        covered = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-6, cover=np.array([[1.5]]))
+    assert covered.n_regions == 1 and covered.stats["cover_added"] == 1
+    assert covered.active[0].tolist() == [True, False, True]
 
 
 def test_dependent_constraints_moving_vertex():

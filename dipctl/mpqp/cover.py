@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dipctl.mpqp.candidate import _KEPT
+from dipctl.mpqp.candidate import _KEPT, _LEX, _lex_alternatives
 from dipctl.mpqp.start import _qp_active_set
 from dipctl.mpqp.walk import _task
 
@@ -42,6 +42,17 @@ def _cover(nrm, counter, state, fin, points, check=None):
         _, status, region, lps, qps = _task(mask, tol=_COVER_MIN_RADIUS)
         counter.lps += lps
         counter.qps += qps
+        if status == _LEX:
+            # (a degenerate vertex: the basis the lexicographic rule keeps is a pivot away)
+            for alt in _lex_alternatives(nrm, mask):
+                if state["visited"].get(alt) == _KEPT:
+                    continue
+                _, _, region, lps, qps = _task(alt, tol=_COVER_MIN_RADIUS)
+                counter.lps += lps
+                counter.qps += qps
+                if region is not None and np.all(region[1] @ th <= region[2] + LOCATE_EPS):
+                    mask = alt
+                    break
         if region is None or not np.all(region[1] @ th <= region[2] + LOCATE_EPS):
             state["cover_missed"] += 1  # lower-dimensional, or a degenerate vertex
             continue
