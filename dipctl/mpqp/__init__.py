@@ -39,7 +39,9 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    of the candidate's closure, whose radius bounds the true one from above, decided too few of
    them to pay for itself and was dropped: see docs/benchmarks.md.) Rows whose multiplier or
    slack vanishes identically are decided by a lexicographic perturbation, so that exactly one
-   of several coinciding regions is kept.
+   of several coinciding regions is kept; the active sets one degenerate pivot away from a
+   rejected one are candidates too (at a degenerate vertex the QP may answer only a basis the
+   rule rejects, and the one it keeps need not be a facet away from any region).
    A kept region is cleaned up at once (redundant rows removed, see 6), and across each facet
    its neighbour is named without a solve: on λ_i = 0 the set A minus {i}; on slack_j = 0 the
    set A ∪ {j}, or when that fails LICQ a swap (A ∪ {j}) minus {k} with α_k > 0 (the ratio test
