@@ -453,14 +453,14 @@ def test_batches_started_ahead_build_the_same_partition_in_the_workers(monkeypat
 
     monkeypatch.setattr(refine, "_NEAR_MIN_HITS", 2.0)
     H, F, G, W, S, lo, hi = _problem(1.9e-3)
-    got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.9999)
+    got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.999)
 
     def one_at_a_time(meas, rng, n):
         while True:
             yield meas.finish(meas.start(rng.uniform(-1.0, 1.0, size=(refine._BATCH, n))))
 
     monkeypatch.setattr(refine, "_batches", one_at_a_time)
-    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.9999)
+    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.999)
     assert got.stats["workers"] == 2 and got.stats["refine_confirmations"] >= 1
     for name in ("A", "b", "offsets", "law_F", "law_g"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
