@@ -457,7 +457,7 @@ class _Screened:
     def __init__(self, B, b, n):
         b = b + _OUTER_EPS
         rng = np.random.default_rng(16)
-        picked, leak = [], 0.0
+        picked = []
         for size in _SCREEN_SAMPLES:
             th = rng.uniform(-1.0, 1.0, size=(size, n))
             th = th[np.all(th @ B[picked].T <= b[picked], axis=1)]
@@ -465,12 +465,15 @@ class _Screened:
             # samples at a time (4,096 at once took 37 MB on both-constraints-case1)
             out = np.concatenate([th[i : i + 512] @ B.T > b for i in range(0, len(th), 512)]
                                  + [np.zeros((0, len(b)), dtype=bool)])
-            left = out.any(axis=1)
+            rejected = out.any(axis=1)  # (by some row)
+            left = rejected.copy()  # (by some row, not yet by one picked)
             while left.any() and len(picked) < _SCREEN_MAX:
                 j = int(np.argmax(out[left].sum(axis=0)))
                 picked.append(j)
                 left &= ~out[:, j]
-            leak = left.sum() / max(1, len(th) - (out.any(axis=1) & ~left).sum())
+        # (on the largest sample: of the samples the rows picked let through, the share that
+        # another row rejects)
+        leak = left.sum() / max(1, len(th) - (rejected & ~left).sum())
         self.Bt, self.b = np.ascontiguousarray(B[picked].T), b[picked]  # (n, k), (k,)
         self.rest = (np.ascontiguousarray(B.T), b) if leak > _SCREEN_LEAK else None
 
