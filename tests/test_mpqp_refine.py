@@ -184,27 +184,26 @@ def test_a_border_row_that_cuts_feasible_parameters_is_not_used():
     assert B.shape == (1, 2)
 
 
-def test_near_held_finds_only_regions_that_hold_the_point():
-    # Two regions of the box [-1, 1]²: x ≤ 0 and x ≥ 0.1 (a gap between them). A point is
-    # given the region of one of its nearest reference points only if that region holds it.
-    from types import SimpleNamespace
+def test_the_index_finds_only_regions_that_hold_the_point():
+    # Two regions of the box [-1, 1]²: x ≤ 0 and x ≥ 0.1 (a gap between them), held by a
+    # quarter and by 45 % of the fixed sample: the second is tried first. A point in the gap
+    # gets -1 (its QP decides), with and without the compiled loop.
+    from dipctl.mpqp.finalise import _Finalised
+    from dipctl.mpqp.held import _index, _indexed
 
-    from dipctl.mpqp.nearest import _held, _near_held
-
-    R = [np.array([[1.0, 0.0]]), np.array([[-1.0, 0.0]])]
-    r = [np.array([0.0]), np.array([-0.1])]
-    fin = SimpleNamespace(R=R, r=r)
-    ref_x = np.array([[-0.5, 0.0], [0.5, 0.0]])
-    ref_k = np.array([0, 1])
-    th = np.random.default_rng(3).uniform(-1.0, 1.0, size=(2000, 2))
-    got = _near_held(fin, th, ref_x, ref_k, 0.0, k=1)
-    bb = np.array([[[-1.0, -1.0], [0.0, 1.0]], [[0.1, -1.0], [1.0, 1.0]]])
-    want = _held(fin, bb, th, 0.0)
-    np.testing.assert_array_equal(got, want)  # (the gap 0 < x < 0.1 gets -1: a QP decides)
+    fin = _Finalised(2)
+    fin.add(np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([0.0, 0.5]), [],
+            np.array([[-0.5, -1.0], [0.0, 1.0]]), np.array([-0.25, 0.0]), 0.25, None)
+    fin.add(np.array([[-1.0, 0.0]]), np.array([-0.1]), [],
+            np.array([[0.1, -1.0], [1.0, 1.0]]), np.array([0.5, 0.0]), 0.4, None)
+    rng = np.random.default_rng(3)
+    index = _index(fin, rng.uniform(-1.0, 1.0, size=(2000, 2)), 0.0)
+    assert list(index.regions) == [1, 0]
+    th = rng.uniform(-1.0, 1.0, size=(2000, 2))
+    got = _indexed(index, th, 0.0)
+    want = np.where((th[:, 0] <= 0.0) & (th[:, 0] >= -0.5), 0, np.where(th[:, 0] >= 0.1, 1, -1))
+    np.testing.assert_array_equal(got, want)
     assert (got == -1).any() and (got == 0).any() and (got == 1).any()
-    # A reference point whose region does not hold the sample never lends it that region.
-    wrong = _near_held(fin, th, ref_x, np.array([1, 0]), 0.0, k=1)
-    assert np.all(wrong == -1)
 
 
 def test_the_confirmations_lower_bound_is_clopper_pearson():
@@ -227,16 +226,14 @@ def test_the_confirmations_lower_bound_is_clopper_pearson():
 class _FakeMeasure:
     """Batches of 1,000 feasible parameters with the given misses each (one active set)."""
 
-    near = True  # (so that no batch is started ahead: each one pops its misses when started)
-
     def __init__(self, misses):
         self.misses, self.fin = list(misses), type("F", (), {"r": []})()
 
     def start(self, th):
-        return th, self.misses.pop(0)
+        return th
 
-    def finish(self, started):
-        th, m = started
+    def finish(self, th):
+        m = self.misses.pop(0)  # (here: a batch started ahead and never finished pops none)
         return 1000, ({7: [th[0]] * m} if m else {})
 
 
@@ -365,7 +362,7 @@ def test_the_time_limit_stops_a_batch_midway(monkeypatch):
         return real(points)
 
     monkeypatch.setattr(refine, "_step_active_masks", slow)
-    monkeypatch.setattr(refine, "_near_held", lambda fin, th, *a, **k: np.full(len(th), -1))
+    monkeypatch.setattr(refine, "_indexed", lambda index, th, eps: np.full(len(th), -1))
     H, F, G, W, S, lo, hi = _problem()
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -376,51 +373,59 @@ def test_the_time_limit_stops_a_batch_midway(monkeypatch):
     assert part.stats["coverage_met"] is False and part.n_regions == 2
 
 
-def test_the_nearest_reference_test_stops_when_it_finds_too_few(monkeypatch):
-    # It costs about what a QP does: after a batch in which it finds fewer than
-    # _NEAR_MIN_HITS of the samples it is not asked again (their QPs decide, and the result
-    # is the same); while it finds most, it is asked every batch.
-    from dipctl.mpqp import nearest, refine
-
-    calls = []
-
-    def counting(share):
-        def near(fin, th, *a, **k):
-            calls.append(len(th))
-            out = nearest._near_held(fin, th, *a, **k)
-            out[int(share * len(th)):] = -1  # (find at most this share)
-            return out
-        return near
+def test_the_index_changes_no_answer_and_saves_the_qps(monkeypatch):
+    # The same build with the index switched off (every sample that passes the outer bound
+    # gets its QP): the same regions, the same samples and estimate, and far fewer QPs with it.
+    from dipctl.mpqp import refine
 
     H, F, G, W, S, lo, hi = _problem()
+    got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-2, workers=1, coverage=0.9999)
+    monkeypatch.setattr(refine, "_indexed", lambda index, th, eps: np.full(len(th), -1))
     want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-2, workers=1, coverage=0.9999)
-    batches = want.stats["refine_samples"] // refine._BATCH
-    assert batches >= 3
-    for share, asked in ((0.5, 1), (1.0, batches)):
-        calls.clear()
-        monkeypatch.setattr(refine, "_near_held", counting(share))
-        got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-2, workers=1, coverage=0.9999)
-        assert len(calls) == asked
-        np.testing.assert_array_equal(got.A, want.A)
-        np.testing.assert_array_equal(got.law_g, want.law_g)
-        assert got.stats["coverage_met"] and got.stats["refine_samples"] == batches * refine._BATCH
+    for name in ("A", "b", "offsets", "law_F", "law_g"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    for key in ("refine_samples", "coverage_estimate", "coverage_met", "refine_added"):
+        assert got.stats[key] == want.stats[key]
+    assert got.stats["refine_samples"] >= 3 * refine._BATCH
+    assert got.stats["refine_qp_samples"] < 0.01 * want.stats["refine_qp_samples"]
 
 
-@pytest.mark.parametrize("near_stays", [True, False])
-def test_the_next_batch_is_started_before_this_one_is_finished_once_near_is_off(near_stays):
-    # While the nearest-reference test is on, a batch's start reads the regions, so it must
-    # wait for the last batch's seeding; once it is off, the next batch is started first (its
-    # QPs then run while this one is tested and seeded). The parameters are drawn in order.
+def test_the_index_is_remade_when_the_regions_added_since_hold_many_samples(monkeypatch):
+    # θ in [-1, 1], z ≥ θ, z ≥ 2θ - 1/2: regions θ ≤ 0 (radius 0.5), 0 ≤ θ ≤ 1/2 and θ ≥ 1/2
+    # (radius 0.25 each). The walk at tol 0.3 keeps the first only; the refinement adds the
+    # other two, which hold half the samples: the index is remade, and their samples need no
+    # more QPs. Never remade (_STALE above 1), every one of them gets its QP.
+    from dipctl.mpqp import refine
+
+    made = []
+    real = refine._index
+    monkeypatch.setattr(refine, "_index", lambda fin, *a, **k: made.append(len(fin.r)) or
+                        real(fin, *a, **k))
+    H, F, G, W, S, lo, hi = _problem(0.5)
+    got = solve_mpqp(H, F, G, W, S, lo, hi, tol=0.3, workers=1, coverage=0.999)
+    assert made[0] == 1 and made[-1] == 3 and len(made) == 2
+    monkeypatch.setattr(refine, "_STALE", 2.0)
+    made.clear()
+    stale = solve_mpqp(H, F, G, W, S, lo, hi, tol=0.3, workers=1, coverage=0.999)
+    assert made == [1]
+    np.testing.assert_array_equal(got.A, stale.A)
+    assert got.n_regions == 3 and got.stats["coverage_met"]
+    assert got.stats["refine_samples"] == stale.stats["refine_samples"]
+    assert stale.stats["refine_qp_samples"] > 0.4 * stale.stats["refine_samples"]
+    assert got.stats["refine_qp_samples"] < 0.5 * stale.stats["refine_qp_samples"]
+
+
+def test_the_next_batch_is_started_before_this_one_is_finished():
+    # A batch's start reads only the index, so the next batch is started before this one is
+    # finished and its misses seeded (its index search then runs while this one is seeded).
+    # The parameters are drawn in order.
     from dipctl.mpqp import refine
 
     events = []
 
     class Fake:
-        near = True
-
         def start(self, th):
             events.append(("start", th[0, 0]))
-            self.near = near_stays  # (the rule decides on the first batch)
             return th
 
         def finish(self, th):
@@ -433,25 +438,18 @@ def test_the_next_batch_is_started_before_this_one_is_finished_once_near_is_off(
         events.append(("seed", None))
     draws = np.random.default_rng(5).uniform(-1.0, 1.0, size=(4 * refine._BATCH, 2))
     t = [draws[i * refine._BATCH, 0] for i in range(4)]
-    if near_stays:
-        want = [("start", t[0]), ("finish", t[0]), ("seed", None), ("start", t[1]),
-                ("finish", t[1]), ("seed", None), ("start", t[2]), ("finish", t[2]),
-                ("seed", None)]
-    else:
-        want = [("start", t[0]), ("start", t[1]), ("finish", t[0]), ("seed", None),
-                ("start", t[2]), ("finish", t[1]), ("seed", None), ("start", t[3]),
-                ("finish", t[2]), ("seed", None)]
-    assert events == want
+    assert events == [("start", t[0]), ("start", t[1]), ("finish", t[0]), ("seed", None),
+                      ("start", t[2]), ("finish", t[1]), ("seed", None), ("start", t[3]),
+                      ("finish", t[2]), ("seed", None)]
 
 
 def test_batches_started_ahead_build_the_same_partition_in_the_workers(monkeypatch):
     # The same build with every batch started only after the last one's seeding: the same
     # regions, and the same counts (a batch started ahead and never finished is not drawn).
-    # The nearest-reference test is switched off after the first batch (it finds every
-    # sample here), so that the later batches are started ahead and their QPs go to the pool.
+    # The index is switched off, so that every sample's QP goes to the workers.
     from dipctl.mpqp import refine
 
-    monkeypatch.setattr(refine, "_NEAR_MIN_HITS", 2.0)
+    monkeypatch.setattr(refine, "_indexed", lambda index, th, eps: np.full(len(th), -1))
     H, F, G, W, S, lo, hi = _problem(1.9e-3)
     got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.999)
 

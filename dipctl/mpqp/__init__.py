@@ -68,9 +68,10 @@ Algorithm (our own implementation; the normalised form after Arnström and Axehi
    no region gets the region of its optimal active set, kept however thin (as for ``cover``),
    until the share measured before seeding meets the target or a limit stops it
    (:mod:`dipctl.mpqp.refine`). The walk's regions are untouched: it only adds slivers. A
-   sample's QP names its active set, whose region is tested first, all of a batch's at once
-   (compiled from 1,000 regions on: :mod:`dipctl.mpqp.nearest`); while the regions are few
-   and large, the regions of its nearest earlier samples are tried before any QP.
+   sample is first looked up in an index of the regions (the regions that hold most of a
+   fixed sample first, each region's most discriminating rows first), which places nearly
+   every sample with no QP; the others get their QP, which names their active set, whose
+   region is tested next (compiled from 1,000 regions on: :mod:`dipctl.mpqp.held`).
 6. **Clean-up** of each kept region: rows that hold on the whole box are dropped without an LP;
    rays from the Chebyshev centre certify some facets (and give a point on each, and a way out
    through it); the bounding box (at most 2·nθ LPs: none for a box face a ray hit first) is
@@ -119,13 +120,13 @@ One per stage (``dipctl/mpqp/``); the numbers are the steps above.
 - ``licq.py``: LICQ of an active set (the factor of M_A M_Aᵀ).
 - ``critical_region.py``: an active set's region rows and the lexicographic rule.
 - ``kernels.py``: the compiled (numba) per-candidate arithmetic of ``licq.py`` and
-  ``critical_region.py``, bit for bit the numpy formulation's, and the point test of
-  ``nearest.py``.
+  ``critical_region.py``, bit for bit the numpy formulation's, and the point tests of
+  ``held.py``.
 - ``candidate.py``: 4, one candidate decided (kept, thin, empty, ...) and its neighbours.
 - ``walk.py``: 4, the adjacency walk and the tasks the workers run (``_TASK``).
 - ``pool.py``: the forked worker processes.
 - ``repair.py``: 5, the repair check; ``cover.py``: the ``cover`` points; ``refine.py``: the
-  coverage target; ``nearest.py``: its point test (which region holds a sample).
+  coverage target; ``held.py``: its point tests (which region holds a sample).
 - ``cleanup.py``: 6, redundant rows, facet certificates and exits, the bounding box.
 - ``law.py``: 6, the affine law z(θ) of an active set.
 - ``finalise.py``: the kept regions assembled into a :class:`Partition`'s arrays.

@@ -1,8 +1,8 @@
 """Compiled (numba) kernels for the per-candidate work of the walk: LICQ of an active set with
 the inverse of M_A M_Aᵀ (:func:`_licq_inverse`), its critical region's rows
 (:func:`_region_values`, then :func:`_scaled_rows`) and the LICQ test of one more row
-(:func:`_extension_pivot`); and the refinement's point tests (:func:`_held_among`,
-:func:`_held_in_boxes`).
+(:func:`_extension_pivot`); and the refinement's point tests (:func:`_held_each`,
+:func:`_held_in_boxes`) and its index's row order (:func:`_row_order`).
 
 Why: formed with numpy, a candidate's rows cost ~100-175 µs on the 304-row both-constraints
 problem, almost all of it the overhead of ~25 numpy calls on small arrays (~27 µs here); the
@@ -197,36 +197,22 @@ def _extension_pivot(MM, act, j, Kinv):
 
 
 @numba.njit(cache=True)
-def _held_among(th, nn, ref_k, A, b, offs, eps, out):
-    """The refinement's point test (:func:`dipctl.mpqp.nearest._near_held`): ``out[i]`` = the
-    first region ``ref_k[nn[i, j]]`` (j = 0, 1, ...) whose rows ``A[offs[k]:offs[k + 1]] θ̃ ≤
-    b[...] + eps`` hold at ``th[i]``, left as it is (-1) where none does. A region met twice
-    among a parameter's references is tested once. Shapes: th (q, n), nn (q, k), ref_k (p,),
-    A (rows, n), b (rows,), offs (regions + 1,), out (q,) int64. (Plain sums, not numpy's
-    products: the answers are the same but at a parameter within rounding of ``eps``.)"""
-    q, kk = nn.shape
-    tried = np.empty(kk, np.int64)
-    for i in range(q):
-        nt = 0
-        for j in range(kk):
-            reg = ref_k[nn[i, j]]
-            seen = False
-            for t in range(nt):
-                if tried[t] == reg:
-                    seen = True
-                    break
-            if seen:
-                continue
-            tried[nt] = reg
-            nt += 1
-            if _rows_hold(A, b, offs[reg], offs[reg + 1], th[i], eps):
-                out[i] = reg
-                break
+def _held_each(th, ks, A, b, offs, eps, out):
+    """The refinement's test of each sample in the region of its optimal active set
+    (:func:`dipctl.mpqp.held._held_by`): ``out[i]`` = ``ks[i]`` where region ``ks[i]``'s rows
+    ``A[offs[k]:offs[k + 1]] θ̃ ≤ b[...] + eps`` hold at ``th[i]``, left as it is (-1) where they
+    do not. Shapes: th (q, n), ks (q,) (each a region), A (rows, n), b (rows,), offs
+    (regions + 1,), out (q,) int64. (Plain sums, not numpy's products: the answers are the
+    same but at a parameter within rounding of ``eps``.)"""
+    for i in range(th.shape[0]):
+        k = ks[i]
+        if _rows_hold(A, b, offs[k], offs[k + 1], th[i], eps):
+            out[i] = k
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # (nogil: the refinement runs it in a thread, see _indexed)
 def _held_in_boxes(xs, bb, A, b, offs, eps, out):
-    """The refinement's last point test (:func:`dipctl.mpqp.nearest._held`): ``out[i]`` = the
+    """The refinement's last point test (:func:`dipctl.mpqp.held._held`): ``out[i]`` = the
     lowest region k whose bounding box ``bb[k]`` ((2, n): lower, upper) holds ``xs[i]`` and
     whose rows ``A[offs[k]:offs[k + 1]] θ̃ ≤ b[...] + eps`` hold there, left as it is (-1)
     where none does. Shapes: xs (q, n), bb (regions, 2, n), A (rows, n), b (rows,), offs
@@ -257,3 +243,69 @@ def _rows_hold(A, b, start, stop, x, eps):
         if s > b[row] + eps:
             return False
     return True
+
+
+@numba.njit(cache=True)
+def _row_order(T, bb, A, b, offs, picks, cap, perm):
+    """The order in which :func:`_held_in_boxes` tests each region's rows, for the refinement's
+    index (:func:`dipctl.mpqp.held._index`): of the points of ``T`` (q, n) inside region k's
+    bounding box ``bb[k]`` (the first ``cap``), those outside the region should fail at the
+    first rows. So the first ``picks`` rows are picked greedily (the row that rejects most of
+    the points no row picked yet rejects), then the rest follow by how many of the points they
+    reject, ties in index order. ``perm`` (rows,) int64 receives, for each position of region
+    k's rows ``offs[k]:offs[k + 1]``, the index in ``A`` of the row tested there. (A region's
+    rows hold at a point or not whatever their order: only the cost changes.)"""
+    q, n = T.shape
+    idx = np.empty(cap, np.int64)
+    for k in range(offs.shape[0] - 1):
+        a, e = offs[k], offs[k + 1]
+        m = e - a
+        p = 0
+        for i in range(q):
+            if p == cap:
+                break
+            inside = True
+            for c in range(n):
+                if T[i, c] < bb[k, 0, c] or T[i, c] > bb[k, 1, c]:
+                    inside = False
+                    break
+            if inside:
+                idx[p] = i
+                p += 1
+        V = np.zeros((p, m), np.bool_)
+        cnt = np.zeros(m, np.int64)
+        left = np.zeros(p, np.bool_)  # (rejected by some row, by no row picked yet)
+        for s in range(p):
+            for j in range(m):
+                acc = 0.0
+                for c in range(n):
+                    acc += A[a + j, c] * T[idx[s], c]
+                if acc > b[a + j]:
+                    V[s, j] = True
+                    cnt[j] += 1
+                    left[s] = True
+        used = np.zeros(m, np.bool_)
+        pos = a
+        for _ in range(picks):
+            best, most = -1, 0
+            for j in range(m):
+                if used[j]:
+                    continue
+                c_ = 0
+                for s in range(p):
+                    if left[s] and V[s, j]:
+                        c_ += 1
+                if c_ > most:
+                    best, most = j, c_
+            if best < 0:
+                break
+            used[best] = True
+            perm[pos] = a + best
+            pos += 1
+            for s in range(p):
+                if V[s, best]:
+                    left[s] = False
+        for j in np.argsort(-cnt, kind="mergesort"):
+            if not used[j]:
+                perm[pos] = a + j
+                pos += 1

@@ -12,6 +12,7 @@ adds is one that the coverage needed, and the kept regions of the walk are untou
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import itertools
 import math
@@ -21,7 +22,7 @@ import numpy as np
 
 from dipctl.mpqp.candidate import _KEPT, _LEX, _THIN, _lex_alternatives
 from dipctl.mpqp.cover import _COVER_MIN_RADIUS
-from dipctl.mpqp.nearest import _NEAR_MIN_HITS, _REF_MAX, _held, _held_by, _near_held
+from dipctl.mpqp.held import _held, _held_by, _index, _indexed
 from dipctl.mpqp.symmetry import _one_of_each_pair
 from dipctl.mpqp.walk import _step_active_masks, _step_active_set, _task
 
@@ -34,6 +35,12 @@ _WINDOW_MIN = 2000
 _WINDOW_MAX = 200_000
 #: Parameters drawn without a feasible one after which the search gives up.
 _EMPTY_DRAWS = 64 * _BATCH
+#: The fixed sample of the box the index of the regions is made on (see _index): its size
+#: before the filters (about a quarter passes on both-constraints-case1).
+_INDEX_SAMPLES = 8192
+#: The index is remade when more than this share of a batch's feasible samples were found in
+#: a region only after their QP (regions added since it was made hold them).
+_STALE = 0.25
 
 
 def _window(target):
@@ -48,7 +55,7 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
 
     Two kinds of batch of ``_BATCH`` uniform parameters of the scaled box, each measured by
     :func:`_batches` (one QP per parameter, in ``pool``'s workers, unless the walk's
-    border facets or a nearby region settle it):
+    border facets or the index of the regions settle it):
 
     - the *search* (seeded by ``seed``; a stream of its own, independent of the repair samples
       and of :func:`~dipctl.mpqp.check.check_partition`): each distinct optimal active set
@@ -102,37 +109,40 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
             return "max_regions"
         return None
 
-    search = _batches(meas, rng, n)
-    while stopped is None:
-        try:
-            feasible, missed = next(search)
-            misses = sum(len(xs) for xs in missed.values())
-            added = meas.seed(missed)
-            history.append((feasible, misses, added))
-            win_f = win_m = win_a = 0
-            for f, m_, a in reversed(history):  # the running estimate: the last `need`
-                win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
-                if win_f >= need:
-                    break
-            estimate = (win_f, win_m, False)
-            trace.append(_trace_row(t0, estimate, fin))
-            if allowed >= 0 and _met(history, target):
-                confirmations += 1
-                f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
-                                                  limit_hit, trace, t0)
-                if f:
-                    estimate = (f, m_, True)
-                if stopped is None:
-                    history = []
-                    meas.seed(missed)  # (its misses are spent: the next one draws afresh)
-            elif win_f >= need and win_m and not win_a:
-                stopped = "stalled"
-            elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
-                stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
-        except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
-            stopped = "time_limit"
-        if stopped is None:
-            stopped = limit_hit()
+    try:
+        search = _batches(meas, rng, n)
+        while stopped is None:
+            try:
+                feasible, missed = next(search)
+                misses = sum(len(xs) for xs in missed.values())
+                added = meas.seed(missed)
+                history.append((feasible, misses, added))
+                win_f = win_m = win_a = 0
+                for f, m_, a in reversed(history):  # the running estimate: the last `need`
+                    win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
+                    if win_f >= need:
+                        break
+                estimate = (win_f, win_m, False)
+                trace.append(_trace_row(t0, estimate, fin))
+                if allowed >= 0 and _met(history, target):
+                    confirmations += 1
+                    f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
+                                                      limit_hit, trace, t0)
+                    if f:
+                        estimate = (f, m_, True)
+                    if stopped is None:
+                        history = []
+                        meas.seed(missed)  # (its misses are spent: the next one draws afresh)
+                elif win_f >= need and win_m and not win_a:
+                    stopped = "stalled"
+                elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
+                    stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
+            except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
+                stopped = "time_limit"
+            if stopped is None:
+                stopped = limit_hit()
+    finally:  # (the index's thread: a batch started ahead is not waited for)
+        meas.thread.shutdown(wait=False, cancel_futures=True)
     f, m_, confirmed = estimate
     state["refine_added"] = meas.added
     return {
@@ -190,17 +200,15 @@ def _batches(meas, rng, n):
     """(feasible, {mask: [missed parameters]}) of one batch of ``_BATCH`` uniform parameters
     of ``rng`` after another (:meth:`_Measure.start`, :meth:`_Measure.finish`), without end.
 
-    Once the nearest-reference test is off, starting a batch no longer depends on the regions,
-    so the next one is started before this one is finished and returned: its QPs run in the
+    The next batch is started before this one is finished and returned: its QPs run in the
     workers while the build's own process tests this batch's samples against the regions and
     seeds its misses (which it did while the workers waited). The parameters are drawn in the
     same order, each batch is finished against the regions as they are then, so the answers,
     and the partition, are the same; only when the QPs run changes. A batch started ahead and
     never finished (the last) is not counted as drawn."""
-    ahead = None
+    ahead = meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
     while True:
-        now = ahead if ahead is not None else meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
-        ahead = None if meas.near else meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+        now, ahead = ahead, meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
         yield meas.finish(now)
 
 
@@ -251,8 +259,8 @@ class _Stop(Exception):
 
 class _Measure:
     """The measurement of sampled parameters against the partition being refined, and the
-    seeding of regions from its misses; holds what batches share (the border, the reference
-    points of :func:`_near_held`, the active sets' regions) and the counts for the stats."""
+    seeding of regions from its misses; holds what batches share (the border, the index of
+    the regions, the active sets' regions) and the counts for the stats."""
 
     def __init__(self, nrm, counter, pool, fin, state, outer, tol, deadline=None):
         self.nrm, self.counter, self.pool, self.fin, self.state = nrm, counter, pool, fin, state
@@ -262,11 +270,14 @@ class _Measure:
         n = nrm.E.shape[1]
         self.outer = _Screened(*outer, n)
         self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
-        # Reference points with the region that holds them, for _near_held: every region's
-        # Chebyshev centre to begin with, then the samples that needed a QP, and the seeds.
-        self.ref_x = np.array([cc for cc, _ in fin.cheb], dtype=float).reshape(-1, n)
-        self.ref_k = np.arange(len(self.ref_x), dtype=np.int64)
-        self.near = True  # (whether _near_held is still worth its cost: see _NEAR_MIN_HITS)
+        # The index of the regions (made at the first batch, remade when stale: see finish),
+        # and the fixed sample of the box it is made on, as the batches are filtered.
+        self.index = None
+        self.thread = concurrent.futures.ThreadPoolExecutor(1)
+        train = np.random.default_rng(17).uniform(-1.0, 1.0, size=(_INDEX_SAMPLES, n))
+        if len(nrm.t):
+            train = train[np.all(train @ nrm.T.T <= nrm.t, axis=1)]
+        self.train = train[self.outer.holds(train)]
         self.drawn = self.feasible = self.qp_samples = self.added = self.neighbours_added = 0
 
     def past_deadline(self):
@@ -279,36 +290,29 @@ class _Measure:
         if self.past_deadline():
             raise _Stop
 
-    def _remember(self, xs, ks):
-        if xs and self.near:
-            self.ref_x = np.concatenate([self.ref_x, xs])[-_REF_MAX:]
-            self.ref_k = np.concatenate([self.ref_k, ks])[-_REF_MAX:]
-
     def start(self, th):
         """Begin measuring the scaled parameters ``th`` (q, n): the filters below, then the QPs
         of those left sent to the workers, which begin at once (a forked pool: see
         :meth:`_Pool.map <dipctl.mpqp.pool._Pool.map>`). :meth:`finish` takes the results.
 
-        Once the nearest-reference test is off (see _NEAR_MIN_HITS) nothing here depends on
-        the regions, so the next batch can be started before this one's misses are seeded:
-        its QPs then run while the build's own process tests and seeds (see :func:`_batches`).
-        Returns what :meth:`finish` needs."""
+        Nothing here depends on the regions added since the index was made, so the next
+        batch can be started before this one's misses are seeded (see :func:`_batches`): the
+        index is searched in a thread of this process (compiled, without the GIL), while
+        this process seeds and the workers evaluate the seeds' candidates. (Two threads,
+        half a batch each, gained nothing: the cores are busy.) Returns what :meth:`finish`
+        needs."""
         from dipctl.regions import LOCATE_EPS
 
-        nrm, fin = self.nrm, self.fin
+        nrm = self.nrm
         drawn = len(th)
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
         th = th[self.outer.holds(th)]
-        # Early on most samples lie in the region of a sample seen before nearby: tested first
-        # (no QP), until that finds too few to pay for itself (see _NEAR_MIN_HITS).
-        where = np.full(len(th), -1, dtype=np.int64)
-        if self.near:
-            where = _near_held(fin, th, self.ref_x, self.ref_k, LOCATE_EPS, compiled=True)
-            self.near = len(th) == 0 or np.mean(where >= 0) >= _NEAR_MIN_HITS
-        ask = th[where < 0]
-        return drawn, where, ask, self.pool.map(_step_active_masks, ask, self.check, cheap=True,
-                                                batched=True)
+        # Nearly every sample lies in a region already, most in one of a few large ones: the
+        # index finds those with no QP (see _index).
+        if self.index is None:
+            self.index = _index(self.fin, self.train, LOCATE_EPS, compiled=True)
+        return drawn, th, self.thread.submit(_indexed, self.index, th, LOCATE_EPS)
 
     def finish(self, started):
         """Measure a batch begun by :meth:`start`: infeasible parameters (a parameter-only row
@@ -318,7 +322,17 @@ class _Measure:
         from dipctl.regions import LOCATE_EPS
 
         fin = self.fin
-        drawn, where, ask, results = started
+        drawn, th, where = started
+        while True:
+            try:
+                where = where.result(timeout=self.pool.WAIT_TICK)
+                break
+            except concurrent.futures.TimeoutError:
+                self.check()
+        # (the QPs of the samples the index does not place: a few a batch, sent to the
+        # workers at once, or solved here if fewer than the pool's smallest round)
+        ask = th[where < 0]
+        results = self.pool.map(_step_active_masks, ask, self.check, cheap=True, batched=True)
         # (counted here, not in start: a batch started ahead and never finished is not drawn)
         self.drawn += drawn
         self.qp_samples += len(ask)
@@ -344,8 +358,8 @@ class _Measure:
         feasible += len(feas)
         for i in np.flatnonzero(got < 0):
             missed.setdefault(masks[feas[i]], []).append(xs[i])
-        new_x, new_k = list(xs[got >= 0]), list(got[got >= 0])
-        self._remember(new_x, new_k)
+        if np.sum(got >= 0) > _STALE * feasible:
+            self.index = None  # (remade at the next start, with the regions added since)
         self.feasible += feasible
         return feasible, missed
 
@@ -368,7 +382,7 @@ class _Measure:
         visited, mirror = self.state["visited"], self.state["mirror"]
         todo = _one_of_each_pair(mirror, [(mk, xs[0]) for mk, xs in missed.items()
                                           if visited.get(mk) != _KEPT])
-        before, new_x, new_k = self.added, [], []
+        before = self.added
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
             # (the step's regions are not stepped from: their facets' neighbours are not needed)
@@ -403,9 +417,6 @@ class _Measure:
                     visited[mk] = _KEPT
                     self.added += 1  # (counted at once: a time limit may stop the loop here)
                     self.neighbours_added += step
-                    refs = [xk, cc] if step == 0 else [cc]  # (a seed's sample holds it too)
-                    new_x += refs
-                    new_k += [k] * len(refs)
                     if step == 0:
                         for cands, pt, _dr, _reach, _q in facets:
                             for cm in cands:
@@ -418,7 +429,6 @@ class _Measure:
             self.tried.update(mk for mk, _ in todo)
             if mirror is not None:
                 self.tried.update(mirror.mask(mk) for mk, _ in todo)
-        self._remember(new_x, new_k)
         return self.added - before
 
 
