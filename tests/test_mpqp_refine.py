@@ -229,11 +229,8 @@ class _FakeMeasure:
     def __init__(self, misses):
         self.misses, self.fin = list(misses), type("F", (), {"r": []})()
 
-    def start(self, th):
-        return th
-
-    def finish(self, th):
-        m = self.misses.pop(0)  # (here: a batch started ahead and never finished pops none)
+    def measure(self, th):
+        m = self.misses.pop(0)
         return 1000, ({7: [th[0]] * m} if m else {})
 
 
@@ -302,15 +299,15 @@ def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
     W = np.array([0.0, w, 3.0 * w])
     S = np.array([[-1.0], [-2.0], [-3.0]])
     lo, hi = np.array([-1.0]), np.array([1.0])
-    real, first = refine._Measure.finish, []
+    real, first = refine._Measure.measure, []
 
-    def one_mask_only(self, started):
-        feasible, missed = real(self, started)
+    def one_mask_only(self, th):
+        feasible, missed = real(self, th)
         if missed and not first:
             first.append(next(iter(missed)))
         return feasible, {mk: xs for mk, xs in missed.items() if mk in first}
 
-    monkeypatch.setattr(refine._Measure, "finish", one_mask_only)
+    monkeypatch.setattr(refine._Measure, "measure", one_mask_only)
     part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999,
                       time_limit=5.0)
     assert part.n_regions == 4 and part.stats["coverage_met"]
@@ -337,8 +334,8 @@ def test_a_feasible_set_of_no_volume_stops_the_search(monkeypatch):
     # the search must still end, saying the target was not met, instead of drawing forever.
     import dipctl.mpqp.refine as refine
 
-    monkeypatch.setattr(refine._Measure, "finish", lambda self, started: (
-        setattr(self, "drawn", self.drawn + started[0]), (0, {}))[1])
+    monkeypatch.setattr(refine._Measure, "measure", lambda self, th: (
+        setattr(self, "drawn", self.drawn + len(th)), (0, {}))[1])
     H, F, G, W, S, lo, hi = _problem()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -415,51 +412,17 @@ def test_the_index_is_remade_when_the_regions_added_since_hold_many_samples(monk
     assert got.stats["refine_qp_samples"] < 0.5 * stale.stats["refine_qp_samples"]
 
 
-def test_the_next_batch_is_started_before_this_one_is_finished():
-    # A batch's start reads only the index, so the next batch is started before this one is
-    # finished and its misses seeded (its index search then runs while this one is seeded).
-    # The parameters are drawn in order.
-    from dipctl.mpqp import refine
-
-    events = []
-
-    class Fake:
-        def start(self, th):
-            events.append(("start", th[0, 0]))
-            return th
-
-        def finish(self, th):
-            events.append(("finish", th[0, 0]))
-            return 0, {}
-
-    batches = refine._batches(Fake(), np.random.default_rng(5), 2)
-    for _ in range(3):
-        next(batches)
-        events.append(("seed", None))
-    draws = np.random.default_rng(5).uniform(-1.0, 1.0, size=(4 * refine._BATCH, 2))
-    t = [draws[i * refine._BATCH, 0] for i in range(4)]
-    assert events == [("start", t[0]), ("start", t[1]), ("finish", t[0]), ("seed", None),
-                      ("start", t[2]), ("finish", t[1]), ("seed", None), ("start", t[3]),
-                      ("finish", t[2]), ("seed", None)]
-
-
-def test_batches_started_ahead_build_the_same_partition_in_the_workers(monkeypatch):
-    # The same build with every batch started only after the last one's seeding: the same
-    # regions, and the same counts (a batch started ahead and never finished is not drawn).
-    # The index is switched off, so that every sample's QP goes to the workers.
+def test_the_samples_qps_in_the_workers_build_the_same_partition(monkeypatch):
+    # The index switched off, so that every sample that passes the outer bound gets its QP,
+    # in the two workers or in this process: the same regions and the same counts.
     from dipctl.mpqp import refine
 
     monkeypatch.setattr(refine, "_indexed", lambda index, th, eps: np.full(len(th), -1))
     H, F, G, W, S, lo, hi = _problem(1.9e-3)
     got = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.999)
-
-    def one_at_a_time(meas, rng, n):
-        while True:
-            yield meas.finish(meas.start(rng.uniform(-1.0, 1.0, size=(refine._BATCH, n))))
-
-    monkeypatch.setattr(refine, "_batches", one_at_a_time)
-    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=2, coverage=0.999)
-    assert got.stats["workers"] == 2 and got.stats["refine_confirmations"] >= 1
+    want = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999)
+    assert got.stats["workers"] == 2 and want.stats["workers"] == 1
+    assert got.stats["refine_confirmations"] >= 1
     for name in ("A", "b", "offsets", "law_F", "law_g"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     for key in ("refine_samples", "refine_qp_samples", "qps", "coverage_estimate"):

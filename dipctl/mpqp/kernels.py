@@ -210,7 +210,7 @@ def _held_each(th, ks, A, b, offs, eps, out):
             out[i] = k
 
 
-@numba.njit(cache=True, nogil=True)  # (nogil: the refinement runs it in a thread, see _indexed)
+@numba.njit(cache=True)
 def _held_in_boxes(xs, bb, A, b, offs, eps, out):
     """The refinement's last point test (:func:`dipctl.mpqp.held._held`): ``out[i]`` = the
     lowest region k whose bounding box ``bb[k]`` ((2, n): lower, upper) holds ``xs[i]`` and

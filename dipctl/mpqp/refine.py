@@ -12,7 +12,6 @@ adds is one that the coverage needed, and the kept regions of the walk are untou
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import itertools
 import math
@@ -109,40 +108,37 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
             return "max_regions"
         return None
 
-    try:
-        search = _batches(meas, rng, n)
-        while stopped is None:
-            try:
-                feasible, missed = next(search)
-                misses = sum(len(xs) for xs in missed.values())
-                added = meas.seed(missed)
-                history.append((feasible, misses, added))
-                win_f = win_m = win_a = 0
-                for f, m_, a in reversed(history):  # the running estimate: the last `need`
-                    win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
-                    if win_f >= need:
-                        break
-                estimate = (win_f, win_m, False)
-                trace.append(_trace_row(t0, estimate, fin))
-                if allowed >= 0 and _met(history, target):
-                    confirmations += 1
-                    f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
-                                                      limit_hit, trace, t0)
-                    if f:
-                        estimate = (f, m_, True)
-                    if stopped is None:
-                        history = []
-                        meas.seed(missed)  # (its misses are spent: the next one draws afresh)
-                elif win_f >= need and win_m and not win_a:
-                    stopped = "stalled"
-                elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
-                    stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
-            except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
-                stopped = "time_limit"
-            if stopped is None:
-                stopped = limit_hit()
-    finally:  # (the index's thread: a batch started ahead is not waited for)
-        meas.thread.shutdown(wait=False, cancel_futures=True)
+    search = _batches(meas, rng, n)
+    while stopped is None:
+        try:
+            feasible, missed = next(search)
+            misses = sum(len(xs) for xs in missed.values())
+            added = meas.seed(missed)
+            history.append((feasible, misses, added))
+            win_f = win_m = win_a = 0
+            for f, m_, a in reversed(history):  # the running estimate: the last `need`
+                win_f, win_m, win_a = win_f + f, win_m + m_, win_a + a
+                if win_f >= need:
+                    break
+            estimate = (win_f, win_m, False)
+            trace.append(_trace_row(t0, estimate, fin))
+            if allowed >= 0 and _met(history, target):
+                confirmations += 1
+                f, m_, missed, stopped = _confirm(meas, seed, confirmations, n, size, allowed,
+                                                  limit_hit, trace, t0)
+                if f:
+                    estimate = (f, m_, True)
+                if stopped is None:
+                    history = []
+                    meas.seed(missed)  # (its misses are spent: the next one draws afresh)
+            elif win_f >= need and win_m and not win_a:
+                stopped = "stalled"
+            elif not meas.feasible and meas.drawn >= _EMPTY_DRAWS:
+                stopped = "stalled"  # (a feasible set of no volume: no sample will ever count)
+        except _Stop:  # (the time limit, inside a batch; the regions added so far stay)
+            stopped = "time_limit"
+        if stopped is None:
+            stopped = limit_hit()
     f, m_, confirmed = estimate
     state["refine_added"] = meas.added
     return {
@@ -198,18 +194,14 @@ def _confirm(meas, seed, k, n, size, allowed, limit_hit, trace, t0):
 
 def _batches(meas, rng, n):
     """(feasible, {mask: [missed parameters]}) of one batch of ``_BATCH`` uniform parameters
-    of ``rng`` after another (:meth:`_Measure.start`, :meth:`_Measure.finish`), without end.
+    of ``rng`` after another (:meth:`_Measure.measure`), without end.
 
-    The next batch is started before this one is finished and returned: its QPs run in the
-    workers while the build's own process tests this batch's samples against the regions and
-    seeds its misses (which it did while the workers waited). The parameters are drawn in the
-    same order, each batch is finished against the regions as they are then, so the answers,
-    and the partition, are the same; only when the QPs run changes. A batch started ahead and
-    never finished (the last) is not counted as drawn."""
-    ahead = meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
+    (Session 12 started the next batch, whose QPs then ran in the workers, before this one was
+    seeded. With the index (:func:`~dipctl.mpqp.held._index`) a batch has a few QPs, and its
+    index search, in a thread of its own alongside the seeding, gained nothing measurable: the
+    cores are busy. So the batches are measured in turn.)"""
     while True:
-        now, ahead = ahead, meas.start(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
-        yield meas.finish(now)
+        yield meas.measure(rng.uniform(-1.0, 1.0, size=(_BATCH, n)))
 
 
 #: The local tolerance of the step from a seeded region (:meth:`_Measure.seed`), relative to
@@ -270,10 +262,9 @@ class _Measure:
         n = nrm.E.shape[1]
         self.outer = _Screened(*outer, n)
         self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
-        # The index of the regions (made at the first batch, remade when stale: see finish),
+        # The index of the regions (made at the first batch, remade when stale: see measure),
         # and the fixed sample of the box it is made on, as the batches are filtered.
         self.index = None
-        self.thread = concurrent.futures.ThreadPoolExecutor(1)
         train = np.random.default_rng(17).uniform(-1.0, 1.0, size=(_INDEX_SAMPLES, n))
         if len(nrm.t):
             train = train[np.all(train @ nrm.T.T <= nrm.t, axis=1)]
@@ -290,20 +281,15 @@ class _Measure:
         if self.past_deadline():
             raise _Stop
 
-    def start(self, th):
-        """Begin measuring the scaled parameters ``th`` (q, n): the filters below, then the QPs
-        of those left sent to the workers, which begin at once (a forked pool: see
-        :meth:`_Pool.map <dipctl.mpqp.pool._Pool.map>`). :meth:`finish` takes the results.
-
-        Nothing here depends on the regions added since the index was made, so the next
-        batch can be started before this one's misses are seeded (see :func:`_batches`): the
-        index is searched in a thread of this process (compiled, without the GIL), while
-        this process seeds and the workers evaluate the seeds' candidates. (Two threads,
-        half a batch each, gained nothing: the cores are busy.) Returns what :meth:`finish`
-        needs."""
+    def measure(self, th):
+        """Measure the scaled parameters ``th`` (q, n), a batch: infeasible parameters (a
+        parameter-only row fails, beyond the walk's border facets (:func:`_outer`), or the QP
+        says so) do not count; a feasible one is covered when a region holds it: the first the
+        index of the regions tries that does (no QP), or else, after its QP, the region of
+        its optimal active set or any region. Returns (feasible, {mask: [missed parameters]})."""
         from dipctl.regions import LOCATE_EPS
 
-        nrm = self.nrm
+        nrm, fin = self.nrm, self.fin
         drawn = len(th)
         if len(nrm.t):
             th = th[np.all(th @ nrm.T.T <= nrm.t, axis=1)]
@@ -311,29 +297,12 @@ class _Measure:
         # Nearly every sample lies in a region already, most in one of a few large ones: the
         # index finds those with no QP (see _index).
         if self.index is None:
-            self.index = _index(self.fin, self.train, LOCATE_EPS, compiled=True)
-        return drawn, th, self.thread.submit(_indexed, self.index, th, LOCATE_EPS)
-
-    def finish(self, started):
-        """Measure a batch begun by :meth:`start`: infeasible parameters (a parameter-only row
-        fails, beyond the walk's border facets (:func:`_outer`), or the QP says so) do not
-        count; a feasible one is covered when the region of its optimal active set (or,
-        failing that, any region) holds it. Returns (feasible, {mask: [missed parameters]})."""
-        from dipctl.regions import LOCATE_EPS
-
-        fin = self.fin
-        drawn, th, where = started
-        while True:
-            try:
-                where = where.result(timeout=self.pool.WAIT_TICK)
-                break
-            except concurrent.futures.TimeoutError:
-                self.check()
+            self.index = _index(fin, self.train, LOCATE_EPS, compiled=True)
+        where = _indexed(self.index, th, LOCATE_EPS)
         # (the QPs of the samples the index does not place: a few a batch, sent to the
         # workers at once, or solved here if fewer than the pool's smallest round)
         ask = th[where < 0]
         results = self.pool.map(_step_active_masks, ask, self.check, cheap=True, batched=True)
-        # (counted here, not in start: a batch started ahead and never finished is not drawn)
         self.drawn += drawn
         self.qp_samples += len(ask)
         self.counter.qps += len(ask)  # (one QP each: they meet the parameter-only rows)
@@ -359,7 +328,7 @@ class _Measure:
         for i in np.flatnonzero(got < 0):
             missed.setdefault(masks[feas[i]], []).append(xs[i])
         if np.sum(got >= 0) > _STALE * feasible:
-            self.index = None  # (remade at the next start, with the regions added since)
+            self.index = None  # (remade for the next batch, with the regions added since)
         self.feasible += feasible
         return feasible, missed
 
