@@ -308,13 +308,21 @@ def test_the_step_from_a_seeded_sliver_finds_its_neighbour(monkeypatch):
         return feasible, {mk: xs for mk, xs in missed.items() if mk in first}
 
     monkeypatch.setattr(refine._Measure, "measure", one_mask_only)
-    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999,
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.9999,
                       time_limit=5.0)
     assert part.n_regions == 4 and part.stats["coverage_met"]
     assert part.stats["refine_neighbours_added"] == 1
     for th in (0.5 * w, 1.5 * w):  # the hand law on both slivers
         z = max(0.0, th, 2 * th - w, 3 * th - 3 * w)
         assert _z(part, th) == pytest.approx(z, abs=1e-12)
+    # To 99.9 % there is no step (refine._STEP_ABOVE): the sliver not reported (0.05 % of
+    # the box) stays missing, and the target is met without it.
+    first.clear()
+    part = solve_mpqp(H, F, G, W, S, lo, hi, tol=1e-3, workers=1, coverage=0.999,
+                      time_limit=5.0)
+    assert part.n_regions == 3 and part.stats["coverage_met"]
+    assert part.stats["refine_neighbours_added"] == 0
+    assert np.isnan([_z(part, 0.5 * w), _z(part, 1.5 * w)]).sum() == 1
 
 
 def test_two_slivers_seeded_together_are_each_added_once():

@@ -21,8 +21,11 @@ from dipctl import regions as _regions
 #: (:func:`~dipctl.mpqp.candidate._lex_alternatives`): where a QP answered only rejected
 #: bases at a degenerate vertex, version 7 missed the region the rule keeps (one problem had
 #: none at all). A partition without such a rejection (every shipped scenario's, the study's,
-#: the benchmarks') is the same as version 7's, bit for bit.
-ENGINE_VERSION = "8"
+#: the benchmarks') is the same as version 7's, bit for bit. 9: a coverage target of at most
+#: 99.9 % is refined without the step from a seeded region (:data:`~dipctl.mpqp.refine.
+#: _STEP_ABOVE`): fewer regions (2,697 against 8,125 on both-constraints-case1); builds
+#: without a target, and with a target above 99.9 %, are version 8's, bit for bit.
+ENGINE_VERSION = "9"
 
 
 class BuildLimitError(RuntimeError):

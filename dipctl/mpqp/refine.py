@@ -92,7 +92,8 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     need = _window(target)
     size, allowed = _confirm_size(target)
     meas = _Measure(nrm, counter, pool, fin, state, _outer(state.get("boundary", ()), counter, n),
-                    tol, None if time_limit is None else t0 + time_limit)
+                    tol, None if time_limit is None else t0 + time_limit,
+                    step=target > _STEP_ABOVE)
     history = []  # (feasible, misses, added) per search batch since the last confirmation
     trace = []  # (seconds since the build began, estimate, its feasible samples, regions)
     stopped = None
@@ -208,6 +209,14 @@ def _batches(meas, rng, n):
 #: the walk's: 1e-4 for the both-constraints scenarios' 1e-3 (1e-5 kept 2,234 more regions in
 #: the same 120 s, and covered the same).
 _LOCAL_TOL = 0.1
+#: The step is taken only for coverage targets above this. It pays where a miss is costly to
+#: find by sampling: on both-constraints-case1 to 99.99 % it was met in 50-75 s with the step
+#: (16,657 regions) and in 287 s without (10,405 regions, 32 MB). To 99.9 % a miss costs a
+#: tenth of that, and the step's many small regions cost more than they save: without it,
+#: 2,697 regions (7.6 MB, 99.940 % of an independent 200,000-state sample) in 35.1 s, against
+#: 8,125 (25.3 MB, 99.955 %) in 42.2 s, the same run. (When a sample cost a QP, session 11,
+#: the step won there too: 41.9 s against 71.4 s.)
+_STEP_ABOVE = 0.999
 
 #: Feasible parameters a confirmation measures: 20 / (1 - target) (a pass then allows 12
 #: misses, 0.6 of what the target allows; a partition missing half of that passes ~4 times in
@@ -254,8 +263,9 @@ class _Measure:
     seeding of regions from its misses; holds what batches share (the border, the index of
     the regions, the active sets' regions) and the counts for the stats."""
 
-    def __init__(self, nrm, counter, pool, fin, state, outer, tol, deadline=None):
+    def __init__(self, nrm, counter, pool, fin, state, outer, tol, deadline=None, step=True):
         self.nrm, self.counter, self.pool, self.fin, self.state = nrm, counter, pool, fin, state
+        self.step = step  # (whether seed steps across a seeded region's facets: _STEP_ABOVE)
         self.deadline = deadline  # (time.perf_counter() seconds, or None)
         self.local_tol = tol * _LOCAL_TOL
         self.tried = set()  # candidates evaluated at the local tolerance
@@ -334,7 +344,8 @@ class _Measure:
 
     def seed(self, missed):
         """Give each active set of ``missed`` ({mask: [parameters]}) its region, kept however
-        thin (as the cover pass does), and then walk one step from each region so added: the
+        thin (as the cover pass does), and then (if ``self.step``: a target above
+        _STEP_ABOVE) walk one step from each region so added: the
         candidates across its facets that no region holds yet are evaluated at the local
         tolerance (``tol`` x :data:`_LOCAL_TOL`), and kept if at least that thick. Slivers
         come in clusters (a thin region has 43-151 thin neighbours on both-constraints-case1),
@@ -354,8 +365,9 @@ class _Measure:
         before = self.added
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
             nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
-            # (the step's regions are not stepped from: their facets' neighbours are not needed)
-            task = functools.partial(_task, tol=tol, facets=step == 0)
+            # (the step's regions are not stepped from: their facets' neighbours are not needed;
+            # without the step (see _STEP_ABOVE) only a rejected seed's pivots are tried)
+            task = functools.partial(_task, tol=tol, facets=step == 0 and self.step)
             for (mask, status, region, lps, qps), (_mk, x) in zip(
                     self.pool.map(task, [mk for mk, _ in todo], self.check), todo, strict=True):
                 self.check()
