@@ -59,8 +59,9 @@ def _refine(nrm, counter, limits, t0, state, fin, pool, target, seed, tol):
     - the *search* (seeded by ``seed``; a stream of its own, independent of the repair samples
       and of :func:`~dipctl.mpqp.check.check_partition`): each distinct optimal active set
       among a batch's misses is evaluated with the thinness threshold of the cover pass
-      (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept, and the candidates across its
-      facets are tried at a tenth of the walk's ``tol`` (:meth:`_Measure.seed`). Its running
+      (:data:`~dipctl.mpqp.cover._COVER_MIN_RADIUS`) and kept, and, for a target above
+      _STEP_ABOVE, the candidates across its facets are tried at a tenth of the walk's
+      ``tol`` (:meth:`_Measure.seed`). Its running
       share covered, over the most recent batches holding :func:`_window` feasible
       parameters, only says when to confirm (:func:`_met`): it is optimistic where it is read,
       because it is read after every batch and the first lucky window stops it. On
