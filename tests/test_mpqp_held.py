@@ -27,11 +27,12 @@ def _random_regions(rng, count, n):
     return fin, np.array(centres)
 
 
-def _boxed_regions(rng, count, n, half=0.3):
+def _boxed_regions(rng, count, n, half=0.3, fin=None):
     """``count`` random bounded polytopes of [-1, 1]^n: 3-12 random slabs (as in
     _random_regions) and the box of half-width ``half`` around the same centre, each with its
-    bounding box (the box's, clipped: an outer box, as the clean-up's is)."""
-    fin = _Finalised(n)
+    bounding box (the box's, clipped: an outer box, as the clean-up's is); added to ``fin``
+    if given."""
+    fin = _Finalised(n) if fin is None else fin
     for _ in range(count):
         c = rng.uniform(-1.0, 1.0, n)
         m = int(rng.integers(3, 13))
@@ -106,6 +107,37 @@ def test_a_wrong_index_is_caught_by_the_reference():
     b = index.b.copy()
     b[: index.offs[50]] += 0.2  # (the first 50 regions grown: they hold what they must not)
     assert not passes(held._Index(index.A, b, index.offs, index.bb, index.regions, True))
+
+
+def test_a_remade_index_orders_only_the_regions_added_since_and_checks_between(monkeypatch):
+    # The index remade from the last one (previous=) is the one made afresh, array for array,
+    # but the kernel orders the rows of the 600 new regions only, in chunks of at most
+    # _INDEX_CHUNK with check() before each (a check that raises stops it).
+    rng = np.random.default_rng(23)
+    fin = _boxed_regions(rng, 1100, 3)
+    train = rng.uniform(-1.0, 1.0, size=(2000, 3))
+    old = held._index(fin, train, 1e-9, compiled=True)
+    _boxed_regions(rng, 600, 3, fin=fin)
+    fresh = held._index(fin, train, 1e-9, compiled=True)
+    ordered, calls = [], []
+    real = kernels._row_order
+
+    def counting(T, bb, A, b, offs, *args):
+        ordered.append(len(offs) - 1)
+        return real(T, bb, A, b, offs, *args)
+
+    monkeypatch.setattr(kernels, "_row_order", counting)
+    remade = held._index(fin, train, 1e-9, compiled=True, previous=old,
+                         check=lambda: calls.append(1))
+    for name in ("A", "b", "offs", "bb", "regions", "perm"):
+        np.testing.assert_array_equal(getattr(remade, name), getattr(fresh, name))
+    assert ordered == [512, 88] and len(calls) == 2
+
+    def stop():
+        raise RuntimeError("time limit")
+
+    with pytest.raises(RuntimeError):
+        held._index(fin, train, 1e-9, compiled=True, check=stop)
 
 
 def test_the_row_order_is_a_permutation_of_each_regions_rows_most_rejecting_first():

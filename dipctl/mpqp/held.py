@@ -23,6 +23,9 @@ _COMPILED_MIN = 1000
 #: bounding box.
 _INDEX_PICKS = 4
 _INDEX_CAP = 512
+#: Regions whose rows are ordered at a call of the kernel: between calls the caller's
+#: ``check`` runs (a time limit, Ctrl-C), ~0.3 s of work on both-constraints-case1.
+_INDEX_CHUNK = 512
 
 
 @dataclass(frozen=True)
@@ -30,7 +33,10 @@ class _Index:
     """Regions of the partition in the order the index tries them, with the order of their
     rows (:func:`_index`): region j of the index is ``regions[j]`` of the partition, its rows
     ``A[offs[j]:offs[j + 1]] θ̃ ≤ b[...]`` (the same rows, reordered), its bounding box
-    ``bb[j]``. Shapes: A (rows, n), b (rows,), offs (k + 1,), bb (k, 2, n), regions (k,)."""
+    ``bb[j]``. ``perm``: the order of every region's rows in the partition's own numbering
+    (kept so that a remade index orders only the regions added since), None unless
+    ``compiled``. Shapes: A (rows, n), b (rows,), offs (k + 1,), bb (k, 2, n), regions (k,),
+    perm (rows,)."""
 
     A: np.ndarray
     b: np.ndarray
@@ -38,14 +44,17 @@ class _Index:
     bb: np.ndarray
     regions: np.ndarray
     compiled: bool
+    perm: np.ndarray | None = None
 
 
-def _index(fin, train, eps, compiled=False):
+def _index(fin, train, eps, compiled=False, previous=None, check=None):
     """An index of every region of ``fin`` for :func:`_indexed`: the regions ordered by how
     many of the scaled parameters ``train`` (q, n) they hold (most first), so that a parameter
     is usually held by one of the first it tries; with ``compiled`` (and at least
     _COMPILED_MIN regions) each region's rows ordered so that a parameter in its bounding box
-    but not in it fails at the first rows (:func:`~dipctl.mpqp.kernels._row_order`).
+    but not in it fails at the first rows (:func:`~dipctl.mpqp.kernels._row_order`): only
+    for the regions added since ``previous`` (an index of the same ``fin`` and ``train``), if
+    given, and _INDEX_CHUNK regions at a time, ``check()`` between.
 
     Why: on both-constraints-case1 the walk's 1,627 regions hold 99.8 % of the feasible
     parameters, and the refinement asked a QP (~21 µs, in the workers) of every sample that
@@ -57,11 +66,20 @@ def _index(fin, train, eps, compiled=False):
     A, b, offs, bb = A.copy(), b.copy(), offs.copy(), np.ascontiguousarray(bb)
     train = np.ascontiguousarray(train)
     compiled = bool(compiled and len(offs) - 1 >= _COMPILED_MIN)
+    perm = None
     if compiled:
         from dipctl.mpqp.kernels import _row_order
 
         perm = np.empty(len(b), dtype=np.int64)
-        _row_order(train, bb, A, b, offs, _INDEX_PICKS, _INDEX_CAP, perm)
+        done = 0
+        if previous is not None and previous.perm is not None:
+            done = len(previous.regions)
+            perm[: offs[done]] = previous.perm[: offs[done]]
+        for k in range(done, len(offs) - 1, _INDEX_CHUNK):
+            if check is not None:
+                check()
+            _row_order(train, bb[k : k + _INDEX_CHUNK], A, b, offs[k : k + _INDEX_CHUNK + 1],
+                       _INDEX_PICKS, _INDEX_CAP, perm)
         A, b = np.ascontiguousarray(A[perm]), b[perm]
     ident = _Index(A, b, offs, bb, np.arange(len(offs) - 1, dtype=np.int64), compiled)
     got = _indexed(ident, train, eps)
@@ -71,7 +89,7 @@ def _index(fin, train, eps, compiled=False):
     rows += np.arange(len(rows))
     return _Index(np.ascontiguousarray(A[rows]), b[rows],
                   np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
-                  np.ascontiguousarray(bb[order]), order.astype(np.int64), compiled)
+                  np.ascontiguousarray(bb[order]), order.astype(np.int64), compiled, perm)
 
 
 def _indexed(index, th, eps):

@@ -273,9 +273,10 @@ class _Measure:
         n = nrm.E.shape[1]
         self.outer = _Screened(*outer, n)
         self.region_of = {sum(1 << i for i in act): k for k, act in enumerate(fin.acts)}
-        # The index of the regions (made at the first batch, remade when stale: see measure),
+        # The index of the regions (made at the first batch, remade when stale: see measure,
+        # ordering the rows of only the regions added since),
         # and the fixed sample of the box it is made on, as the batches are filtered.
-        self.index = None
+        self.index, self.stale = None, False
         train = np.random.default_rng(17).uniform(-1.0, 1.0, size=(_INDEX_SAMPLES, n))
         if len(nrm.t):
             train = train[np.all(train @ nrm.T.T <= nrm.t, axis=1)]
@@ -307,8 +308,10 @@ class _Measure:
         th = th[self.outer.holds(th)]
         # Nearly every sample lies in a region already, most in one of a few large ones: the
         # index finds those with no QP (see _index).
-        if self.index is None:
-            self.index = _index(fin, self.train, LOCATE_EPS, compiled=True)
+        if self.index is None or self.stale:
+            self.index = _index(fin, self.train, LOCATE_EPS, compiled=True,
+                                previous=self.index, check=self.check)
+            self.stale = False
         where = _indexed(self.index, th, LOCATE_EPS)
         # (the QPs of the samples the index does not place: a few a batch, sent to the
         # workers at once, or solved here if fewer than the pool's smallest round)
@@ -339,7 +342,7 @@ class _Measure:
         for i in np.flatnonzero(got < 0):
             missed.setdefault(masks[feas[i]], []).append(xs[i])
         if np.sum(got >= 0) > _STALE * feasible:
-            self.index = None  # (remade for the next batch, with the regions added since)
+            self.stale = True  # (remade for the next batch, with the regions added since)
         self.feasible += feasible
         return feasible, missed
 
