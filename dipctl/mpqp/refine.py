@@ -364,24 +364,22 @@ class _Measure:
         candidates that mirror each other only the first is evaluated. Returns the regions
         added."""
         visited, mirror = self.state["visited"], self.state["mirror"]
-        todo = _one_of_each_pair(mirror, [(mk, xs[0]) for mk, xs in missed.items()
-                                          if visited.get(mk) != _KEPT])
+        todo = _one_of_each_pair(mirror, [mk for mk in missed if visited.get(mk) != _KEPT])
         before = self.added
         for step, tol in enumerate((_COVER_MIN_RADIUS, self.local_tol)):
-            nxt = {}  # candidate -> a point of its closure (on the facet it was found across)
+            nxt = {}  # the step's candidates, in the order found (a dict as an ordered set)
             # (the step's regions are not stepped from: their facets' neighbours are not needed;
             # without the step (see _STEP_ABOVE) only a rejected seed's pivots are tried)
             task = functools.partial(_task, tol=tol, facets=step == 0 and self.step)
-            for (mask, status, region, lps, qps), (_mk, x) in zip(
-                    self.pool.map(task, [mk for mk, _ in todo], self.check), todo, strict=True):
+            for mask, status, region, lps, qps in self.pool.map(task, todo, self.check):
                 self.check()
                 self.counter.lps += lps
                 self.counter.qps += qps
-                pairs = [(mask, region, x)]
+                pairs = [(mask, region)]
                 if mirror is not None and (twin := mirror.mask(mask)) != mask:
                     # (the mirror image has the same status; its region, the mirror region)
-                    pairs.append((twin, None if region is None else mirror.region(region), -x))
-                for image, (mk, reg, xk) in enumerate(pairs):
+                    pairs.append((twin, None if region is None else mirror.region(region)))
+                for image, (mk, reg) in enumerate(pairs):
                     self.state["candidates"] += 1
                     self.state["mirrored"] += image
                     if reg is None:
@@ -391,7 +389,7 @@ class _Measure:
                             # a pivot away; tried with the step's candidates)
                             for cm in _lex_alternatives(self.nrm, mk):
                                 if visited.get(cm) in (None, _THIN) and cm not in self.tried:
-                                    nxt.setdefault(cm, xk)
+                                    nxt.setdefault(cm)
                         continue
                     if visited.get(mk) == _KEPT:
                         continue  # (a mirror image kept before)
@@ -403,17 +401,16 @@ class _Measure:
                     self.added += 1  # (counted at once: a time limit may stop the loop here)
                     self.neighbours_added += step
                     if step == 0:
-                        for cands, pt, _dr, _reach, _q in facets:
+                        for cands, _pt, _dr, _reach, _q in facets:
                             for cm in cands:
                                 if visited.get(cm) in (None, _THIN) and cm not in self.tried:
-                                    nxt.setdefault(cm, pt)
+                                    nxt.setdefault(cm)
             # (a candidate seeded in this batch may also lie across another seed's facet: it
             # is kept by now, and must not be added twice)
-            todo = _one_of_each_pair(mirror, [(mk, pt) for mk, pt in nxt.items()
-                                              if visited.get(mk) != _KEPT])
-            self.tried.update(mk for mk, _ in todo)
+            todo = _one_of_each_pair(mirror, [mk for mk in nxt if visited.get(mk) != _KEPT])
+            self.tried.update(todo)
             if mirror is not None:
-                self.tried.update(mirror.mask(mk) for mk, _ in todo)
+                self.tried.update(mirror.mask(mk) for mk in todo)
         return self.added - before
 
 

@@ -56,18 +56,18 @@ class _Mirror:
                 np.stack([-bbox[1], -bbox[0]]), (law_F, -law_g), mirrored)
 
 
-def _one_of_each_pair(mirror, todo):
-    """``todo`` ([(mask, point), ...]) without the entries whose mirror image comes earlier in
-    it (all of it when ``mirror`` is None): that one is evaluated, and the other is decided as
+def _one_of_each_pair(mirror, masks):
+    """``masks`` (active sets, in order) without those whose mirror image comes earlier in it
+    (all of them when ``mirror`` is None): that one is evaluated, and the other is decided as
     its image (the walk's rounds, sorted by mask, and the refinement's seeds)."""
     if mirror is None:
-        return todo
+        return list(masks)
     seen, out = set(), []
-    for mk, pt in todo:
+    for mk in masks:
         if mirror.mask(mk) in seen:
             continue
         seen.add(mk)
-        out.append((mk, pt))
+        out.append(mk)
     return out
 
 

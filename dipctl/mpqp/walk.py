@@ -179,8 +179,7 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
                     nxt.add(mirror.mask(mask))
             check_limits(len(nxt))
         # (of two candidates that mirror each other, the smaller mask is evaluated)
-        frontier = [mk for mk, _ in _one_of_each_pair(
-            mirror, [(mk, None) for mk in sorted(nxt) if mk not in visited])]
+        frontier = _one_of_each_pair(mirror, [mk for mk in sorted(nxt) if mk not in visited])
 
 
 def _with_mirror(mirror, mask, region, visited):
