@@ -23,7 +23,7 @@ from dipctl.mpqp.cleanup import _minimal_rows
 from dipctl.mpqp.law import _affine_law
 from dipctl.mpqp.lp import _Counter
 from dipctl.mpqp.partition import BuildLimitError
-from dipctl.mpqp.start import _qp_active_masks, _qp_active_set
+from dipctl.mpqp.start import _qp_active_masks
 from dipctl.mpqp.symmetry import _one_of_each_pair
 
 
@@ -31,11 +31,9 @@ def _step_active_set(point):
     """Optimal active set (bit mask) at ``point`` (θ̃), or None where the QP is infeasible:
     the task that crosses a facet (see :func:`_explore`)."""
     nrm = _TASK["nrm"]
-    counter = _Counter()
     if len(nrm.t) and np.any(nrm.T @ point > nrm.t):
         return None, 0, 0  # a parameter-only constraint fails
-    act = _qp_active_set(nrm, point, counter)
-    return (None if act is None else sum(1 << i for i in act)), counter.lps, counter.qps
+    return _qp_active_masks(nrm, [point])[0], 0, 1  # (one QP, no LP)
 
 
 def _step_active_masks(points):
