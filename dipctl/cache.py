@@ -5,9 +5,12 @@ is stored once under ``<cache_dir>/<key>.h5`` where ``key`` is a hash of the *nu
 the mpQP (:func:`cache_key`), never of the YAML text: reformatting a scenario file, or giving the
 same matrices in another order, finds the same entry; changing one number builds a new one.
 
-The cache knows nothing about the engine: it stores any flat ``dict`` of numpy arrays and scalars
-(the engine's ``Partition.to_arrays()``), the problem matrices and a provenance ``dict``. The file
-layout is described in ``docs/cache-format.md`` and can be read with h5py alone.
+The cache knows little about the engine: it stores any flat ``dict`` of numpy arrays and scalars
+(the engine's ``Partition.to_arrays()``), the problem matrices and a provenance ``dict``. The one
+thing it knows: a partition's region rows are stored by their sources and recomputed on reading
+(:mod:`dipctl.mpqp.compact`: ~10x smaller files, the same bits, checked). The file layout is
+described in ``docs/cache-format.md``; :func:`export_entry` writes a file with every row in full,
+for readers with h5py alone.
 
 Robustness rules (see :func:`get_or_build`):
 
@@ -57,10 +60,11 @@ import numpy as np
 
 # Version of the meaning of the engine's output: part of every key (the engine's own constant).
 from dipctl.mpqp import ENGINE_VERSION
+from dipctl.mpqp.compact import compact_rows, expand_rows
 
 #: Version of the file layout. Bump when the layout changes; older files then fail to load, are
 #: moved aside and rebuilt.
-CACHE_SCHEMA_VERSION = 1
+CACHE_SCHEMA_VERSION = 2
 #: Written as the root attribute ``format`` so a stray HDF5 file is recognised as "not ours".
 FORMAT_NAME = "dipctl-regions-cache"
 #: Environment variable overriding :func:`default_cache_dir`.
@@ -288,6 +292,10 @@ def _read(path: Path, expected_key: str, hit: bool) -> CacheEntry:
             actual = _content_hash(arrays, problem)
             if stored != actual:
                 raise CacheCorrupt(f"{path}: content checksum mismatch (stored {stored!r})")
+        try:
+            arrays = expand_rows(arrays)
+        except ValueError as exc:
+            raise CacheCorrupt(f"{path}: region rows: {exc}") from None
     except CacheCorrupt:
         raise
     except Exception as exc:  # anything h5py/numpy raise on a damaged file
@@ -378,9 +386,27 @@ def _attr_value(v):
 # --------------------------------------------------------------------------------------------
 
 
-def _write(path: Path, key: str, arrays: dict, problem: dict, provenance: dict) -> None:
-    """Write a complete cache file to ``path`` (a temporary name), flushed and fsync-ed."""
-    arrays = _storable(arrays, "partition")
+def export_entry(entry: CacheEntry, path) -> Path:
+    """Write ``entry`` to ``path`` with every region's rows in full (``A`` and ``b``, no
+    ``rows_*``): a file for readers without dipctl (h5py alone, MATLAB, Julia), and a valid
+    cache file when named ``<key>.h5``. Written to a temporary name and renamed, so ``path``
+    is either left as it was or complete. Returns ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    try:
+        _write(tmp, entry.key, entry.arrays, entry.problem, entry.provenance, compact=False)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write(path: Path, key: str, arrays: dict, problem: dict, provenance: dict,
+           compact: bool = True) -> None:
+    """Write a complete cache file to ``path`` (a temporary name), flushed and fsync-ed; the
+    region rows by their sources (:func:`~dipctl.mpqp.compact.compact_rows`) if ``compact``."""
+    arrays = _storable(compact_rows(arrays) if compact else arrays, "partition")
     problem = _storable(problem, "problem")
     with _open_h5(path, "w") as f:
         f.attrs["format"] = FORMAT_NAME

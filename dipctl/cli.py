@@ -892,6 +892,42 @@ def cache_info(key: Annotated[str, typer.Argument(help="Cache key, a unique pref
         _out().print_json(json.dumps(json_safe(doc), default=str))
 
 
+@cache_app.command("export")
+def cache_export(key: Annotated[str, typer.Argument(help="Cache key, a unique prefix of one, or "
+                                                         "a file.")],
+                 out: Annotated[Path, typer.Argument(help="The HDF5 file to write.")],
+                 cache_dir: CacheDirOpt = None, as_json: JsonOpt = False):
+    """Write one cached partition with every region's rows in full, for readers with h5py
+    alone (the cache stores most rows by their sources)."""
+    from dipctl import cache
+    from dipctl.cache_check import check_entry
+
+    def work():
+        try:
+            path = cache.find_entry(_cache_dir(cache_dir), key)
+        except LookupError as exc:
+            raise InputError(str(exc)) from None
+        try:
+            entry = cache.load_entry(path)
+            check_entry(entry)
+        except cache.CacheCorrupt as exc:
+            raise InputError(" ".join(str(exc).split())) from None
+        try:
+            cache.export_entry(entry, out)
+        except OSError as exc:
+            raise InputError(f"{out}: cannot write: {exc.strerror or exc}") from None
+        return path, entry
+
+    path, entry = _run(as_json, work)
+    doc = {"key": entry.key, "from": str(path), "path": str(out),
+           "regions": int(entry.arrays["n_regions"]), "file_bytes": out.stat().st_size}
+    if as_json:
+        _emit_json(doc)
+    else:
+        _out().print(f"wrote {out} ({doc['regions']} regions, {doc['file_bytes'] / 1024:.0f} kB, "
+                     "rows in full)", markup=False, highlight=False)
+
+
 @cache_app.command("clear")
 def cache_clear(keys: Annotated[list[str] | None, typer.Argument(help="Keys (default all).")]
                 = None, cache_dir: CacheDirOpt = None, as_json: JsonOpt = False):

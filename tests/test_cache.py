@@ -540,8 +540,18 @@ def test_engine_partition_round_trip_and_documented_snippet(tmp_path):
     np.testing.assert_array_equal(back.evaluate(thetas), part.evaluate(thetas))
     assert back.stats == part.stats and back.n_regions == part.n_regions == 2
 
+    # The cache holds the rows by their sources; the snippet reads an exported file.
+    with h5py.File(entry.path, "r") as f:
+        assert "A" not in f["partition"] and "rows_twin" in f["partition"]
+    (tmp_path / "out").mkdir()
+    full = cache.export_entry(cache.load_entry(entry.path), tmp_path / "out" / f"{key}.h5")
     namespace = {}
     exec(compile(_doc_snippet(), "docs/cache-format.md", "exec"), namespace)
     for th in thetas:
-        np.testing.assert_allclose(namespace["evaluate"](entry.path, th), part.evaluate(th))
-    assert namespace["evaluate"](entry.path, np.array([5.0])) is None
+        np.testing.assert_allclose(namespace["evaluate"](full, th), part.evaluate(th))
+    assert namespace["evaluate"](full, np.array([5.0])) is None
+    # The exported file is a cache file too (under its key's name): the same arrays.
+    a, b = cache.load_entry(full).arrays, cache.load_entry(entry.path).arrays
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name])

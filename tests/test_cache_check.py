@@ -289,3 +289,32 @@ def test_ambiguous_prefix_is_refused_naming_the_candidates(tmp_path):
 
 def _lines(text):
     return [line for line in text.splitlines() if line.strip()]
+
+
+def test_cache_export_writes_every_row_in_full_and_refuses_a_bad_entry(good, tmp_path):
+    sc, path = good
+    folder = tmp_path / "c"
+    folder.mkdir()
+    shutil.copy(path, folder / path.name)
+    out = tmp_path / "full.h5"
+    r = CliRunner().invoke(app, ["cache", "export", path.stem[:8], str(out), "--cache-dir",
+                                 str(folder), "--json"])
+    assert r.exit_code == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["path"] == str(out) and doc["regions"] == 19 and doc["key"] == path.stem
+    rows = cache.load_entry(path).arrays["A"]
+    with h5py.File(out, "r") as f, h5py.File(path, "r") as g:
+        assert "A" in f["partition"] and not any(n.startswith("rows_") for n in f["partition"])
+        assert "A" not in g["partition"]
+        np.testing.assert_array_equal(f["partition/A"][()], rows)
+    # A rejected entry, and a path that cannot be written: one line, exit 2, no file.
+    _rewrite(folder / path.name, _shift)
+    for args, text in (([path.stem, str(tmp_path / "x.h5")], "differs from the online QP"),
+                       (["f" * 32, str(tmp_path / "x.h5")], "no such cache entry")):
+        bad = CliRunner().invoke(app, ["cache", "export", *args, "--cache-dir", str(folder)])
+        assert bad.exit_code == 2 and len(_lines(bad.stderr)) == 1 and text in bad.stderr
+    shutil.copy(path, folder / path.name)
+    bad = CliRunner().invoke(app, ["cache", "export", path.stem, str(tmp_path / "no" / "x.h5"),
+                                   "--cache-dir", str(folder)])
+    assert bad.exit_code == 2 and len(_lines(bad.stderr)) == 1 and "cannot write" in bad.stderr
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "no").exists()

@@ -309,7 +309,7 @@ def test_cli_against_a_hand_started_cluster_survives_a_killed_worker(hand_cluste
                 run.wait()
         assert procs[1].wait(timeout=10) == -signal.SIGKILL
         assert len(watch.run_on_scheduler(_processing)) == 1
-    assert run.returncode == 0, err
+    assert run.returncode == 0, err or out  # (with --json an error is a JSON document)
     remote = json.loads(out)
     result = CliRunner().invoke(app, args)  # the local executor, in this process
     assert result.exit_code == 0, result.output

@@ -37,6 +37,13 @@ def _kernels(count=True):
     return kernels
 
 
+def _start_kernels():
+    """Start the compiled kernels now, whatever the count (a caller about to form the rows of
+    thousands of active sets: the result does not depend on it, see _NUMPY_FIRST)."""
+    _STARTED["formed"] = max(_STARTED["formed"], _NUMPY_FIRST)
+    _kernels()
+
+
 def _region_rows(nrm, act, Kinv, with_ids=False):
     """Inequalities R θ̃ ≤ r (unit rows) of the critical region of active set ``act``.
 
