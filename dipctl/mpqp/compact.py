@@ -58,8 +58,10 @@ def compact_rows(arrays: dict) -> dict:
     except np.linalg.LinAlgError:  # (H not positive definite: no active set has rows)
         return arrays
     twin = np.full(k, _RECOMPUTED, dtype=np.int64)
-    bits = np.column_stack([A, b]).view(np.uint64)  # (rows, nθ + 1): each row's bits
-    keys = _hashed(bits)
+    # Every row's hash, a block of rows at a time (not one copy of all the rows' bits: on
+    # the 16,657-region partition that would be 130 MB more at the build's peak).
+    keys = np.concatenate([np.zeros(0, dtype=np.uint64)] + [
+        _hashed(_bits(A[i : i + _BLOCK], b[i : i + _BLOCK])) for i in range(0, len(b), _BLOCK)])
     picks, raw = [], []
     seen = {}  # (row count, the b bytes) -> the regions with them (a twin has the same b)
     for r in range(k):
@@ -73,7 +75,7 @@ def compact_rows(arrays: dict) -> dict:
         if j is not None:
             twin[r] = j
             continue
-        pick = rows.pick(r, bits[offs[r] : offs[r + 1]], keys[offs[r] : offs[r + 1]])
+        pick = rows.pick(r, _bits(Ar, b[offs[r] : offs[r + 1]]), keys[offs[r] : offs[r + 1]])
         if pick is None:
             twin[r] = _RAW
             raw.append(r)
@@ -169,8 +171,11 @@ def expand_rows(arrays: dict) -> dict:
 
 
 def _sha(A, b):
-    h = hashlib.sha256(np.ascontiguousarray(A, dtype=np.float64).tobytes())
-    h.update(np.ascontiguousarray(b, dtype=np.float64).tobytes())
+    """SHA-256 of the rows' float64 bytes, ``A`` (C order) then ``b`` (read in place: no
+    copy of the rows)."""
+    h = hashlib.sha256()
+    for x in (A, b):
+        h.update(memoryview(np.ascontiguousarray(x, dtype=np.float64)).cast("B"))
     return h.hexdigest()
 
 
@@ -215,7 +220,7 @@ class _Rows:
         # Each row's bits hashed to one integer, the candidates' sorted: a search per row
         # (~15x faster than a dict of the rows' bytes); the rows found are then compared bit
         # for bit, so a collision only leaves a region's rows stored as they are.
-        cand = np.column_stack([Ac, bc]).view(np.uint64)
+        cand = _bits(Ac, bc)
         kc = _hashed(cand)
         order = np.argsort(kc, kind="stable")  # (stable: the first of equal rows)
         at = np.minimum(np.searchsorted(kc[order], km), len(kc) - 1)
@@ -225,8 +230,15 @@ class _Rows:
         return pos.astype(np.uint16)
 
 
+#: Rows hashed at a time by compact_rows.
+_BLOCK = 1 << 16
 _MUL = np.uint64(0x9E3779B97F4A7C15)  # (odd; splitmix64's increment)
 _SHIFT = np.uint64(31)
+
+
+def _bits(A, b):
+    """The bits of the rows ``[A | b]``: (k, nθ + 1) uint64 (a copy)."""
+    return np.column_stack([A, b]).view(np.uint64)
 
 
 def _hashed(X):
