@@ -76,8 +76,14 @@ _KEY_RE = re.compile(rf"[0-9a-f]{{{KEY_LENGTH}}}")
 # The only file names the cache ever creates (and so the only ones clear() may remove).
 _ENTRY_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5")
 _ASIDE_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.corrupt-[0-9TZ.-]+")
-_TMP_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.h5\.tmp-(?P<pid>[0-9]+)-[0-9a-f]+")
+_TMP_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})(\.[a-z]+)?\.h5\.tmp-(?P<pid>[0-9]+)"
+                     r"-[0-9a-f]+")
 _LOCK_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.lock")
+# Data derived from an entry and kept beside it (store_derived): <key>.<name>.h5.
+_DERIVED_RE = re.compile(rf"(?P<key>[0-9a-f]{{{KEY_LENGTH}}})\.(?P<name>[a-z]+)\.h5")
+_NAME_RE = re.compile(r"[a-z]+")
+#: ``format`` of a derived file.
+DERIVED_FORMAT = "dipctl-derived"
 
 #: Arrays at least this large are gzip-compressed; below it the chunk/filter overhead does not pay.
 _COMPRESS_MIN_BYTES = 64 * 1024
@@ -667,6 +673,71 @@ def _build_and_install(cache_dir: Path, key: str, final: Path, build, check=None
     )
 
 
+# --------------------------------------------------------------------------------------------
+# Derived data: what is computed from an entry and worth keeping beside it
+# --------------------------------------------------------------------------------------------
+
+
+def derived_path(entry_path, name: str) -> Path:
+    """``<key>.<name>.h5`` beside the entry ``<key>.h5`` (``name``: lowercase letters)."""
+    entry_path = Path(entry_path)
+    if not _NAME_RE.fullmatch(name) or not _ENTRY_RE.fullmatch(entry_path.name):
+        raise ValueError(f"no derived file {name!r} for {entry_path.name!r}")
+    return entry_path.with_name(f"{entry_path.name.removesuffix('.h5')}.{name}.h5")
+
+
+def load_derived(entry_path, name: str, source: str) -> dict | None:
+    """The arrays stored by :func:`store_derived` for ``source``, or None when there are none
+    usable: no file, another source (the entry was rebuilt since), or a file that does not
+    read back cleanly (it is then only replaced by the next store; derived data are rebuilt,
+    never trusted). The caller still checks what the arrays say (they are an input)."""
+    path = derived_path(entry_path, name)
+    try:
+        budget = _MAX_EXPANSION * path.stat().st_size + _SMALL_BYTES
+        with _open_h5(path, "r") as f:
+            if (_attr_str(f.attrs.get("format")) != DERIVED_FORMAT
+                    or _attr_str(f.attrs.get("name")) != name
+                    or _attr_str(f.attrs.get("source")) != source
+                    or not isinstance(f.get("data", getlink=False), h5py.Group)
+                    or _declared_bytes(f["data"]) > budget):
+                return None
+            arrays = _read_datasets(f["data"])
+            if _attr_str(f.attrs.get("content_sha256")) != _content_hash(arrays, {}):
+                return None
+    except Exception:  # noqa: BLE001 - missing, truncated, foreign: all mean "none usable"
+        return None
+    return arrays
+
+
+def store_derived(entry_path, name: str, source: str, arrays: dict) -> bool:
+    """Keep ``arrays`` (a flat dict, as an entry's) beside the entry for ``source`` (a string
+    naming what they were computed from: :func:`load_derived` returns them only for the same
+    one). Written to a temporary name and renamed, as an entry is. Returns False, storing
+    nothing, when the folder cannot be written."""
+    path = derived_path(entry_path, name)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    data = _storable(arrays, name)
+    try:
+        with _open_h5(tmp, "w") as f:
+            f.attrs["format"] = DERIVED_FORMAT
+            f.attrs["name"] = name
+            f.attrs["source"] = source
+            f.attrs["content_sha256"] = _content_hash(data, {})
+            g = f.create_group("data")
+            for k, a in data.items():
+                _create_dataset(g, k, a)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in _UNWRITABLE or isinstance(exc, FileNotFoundError):
+            return False
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return True
+
+
 def _dipctl_version():
     from dipctl import __version__
 
@@ -902,7 +973,8 @@ def clear(cache_dir, keys: Iterable[str] | None = None) -> int:
     Notes
     -----
     Only names the cache itself creates are considered: ``<key>.h5``, ``<key>.h5.corrupt-*``,
-    ``<key>.h5.tmp-<pid>-*`` and ``<key>.lock`` with a 32-hex key. A temporary file whose
+    ``<key>.h5.tmp-<pid>-*``, ``<key>.lock`` and derived data (``<key>.<name>.h5``,
+    ``<key>.<name>.h5.tmp-<pid>-*``) with a 32-hex key. A temporary file whose
     process is still running and a lock file that is held belong to a build in progress and are
     left alone; everything else in the folder is never touched.
     """
@@ -935,7 +1007,8 @@ def clear(cache_dir, keys: Iterable[str] | None = None) -> int:
 
 def _classify(name: str):
     """``(kind, key, pid)`` of a file name the cache creates, ``(None, None, None)`` otherwise."""
-    for kind, regex in (("entry", _ENTRY_RE), ("aside", _ASIDE_RE), ("lock", _LOCK_RE)):
+    for kind, regex in (("entry", _ENTRY_RE), ("aside", _ASIDE_RE), ("lock", _LOCK_RE),
+                        ("derived", _DERIVED_RE)):
         m = regex.fullmatch(name)
         if m:
             return kind, m["key"], None

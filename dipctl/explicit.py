@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dipctl import cache
+from dipctl import cache, fastlaw
 from dipctl.design import MPCProblem, mpc_problem, soft_problem, soft_scenario
 from dipctl.fastlaw import FastLaw
 from dipctl.mpqp import BuildLimitError, Partition, solve_mpqp
@@ -287,8 +287,18 @@ class ExplicitLaw:
 
     @functools.cached_property
     def fast(self) -> FastLaw:
-        """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; thread-safe)."""
-        return FastLaw.from_partition(self.partition)
+        """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; thread-safe).
+
+        Its search tree (large partitions: ~6 ms a region to build, 10 s for the 1,627 of
+        both-constraints-case1) is kept beside the cache entry the first time and read back
+        from there afterwards (:func:`dipctl.fastlaw.load_tree`)."""
+        b = self.build
+        entry = b.path if b is not None and b.stored and b.path.exists() else None
+        loaded = entry is not None and fastlaw.load_tree(self.partition, entry)
+        fast = FastLaw.from_partition(self.partition)
+        if entry is not None and fast.uses_tree and not loaded:
+            fastlaw.store_tree(self.partition, entry)
+        return fast
 
     def evaluate(self, x):
         """u0: shape (1,) for a state (6,), (n, 1) for (n, 6); NaN rows outside the partition."""

@@ -39,6 +39,7 @@ serve several threads at once (the kernel releases the GIL).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -47,7 +48,7 @@ import numpy as np
 
 from dipctl import regions as _regions
 
-__all__ = ["FastLaw", "partition_tree"]
+__all__ = ["FastLaw", "load_tree", "partition_tree", "store_tree", "tree_source"]
 
 #: Partitions of at most this many regions are searched region by region (no tree): with the
 #: rows in rejection order most regions cost one row, less than walking a tree.
@@ -102,6 +103,55 @@ def partition_tree(partition, **options) -> _regions.HyperplaneTree:
     if not options and cache is not None:
         cache["hyperplane_tree"] = tree
     return tree
+
+
+#: Version of what :func:`partition_tree` builds from a partition: part of the name a stored
+#: tree is kept under (:func:`tree_source`). Bump when the tree's build changes.
+TREE_VERSION = "1"
+
+
+def tree_source(partition) -> str:
+    """What a partition's tree is computed from, as one string: the tree's version and a
+    SHA-256 of the arrays its build reads (rows, offsets, box, centres, tolerance)."""
+    p = partition
+    h = hashlib.sha256(f"hyperplane-tree {TREE_VERSION}".encode())
+    for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, [float(p.tol)]):
+        a = np.ascontiguousarray(x, dtype=np.int64 if x is p.offsets else np.float64)
+        h.update(str(a.shape).encode())
+        h.update(memoryview(a).cast("B"))
+    return f"{TREE_VERSION}:{h.hexdigest()}"
+
+
+def load_tree(partition, entry_path) -> bool:
+    """Adopt the tree stored beside the cache entry ``entry_path`` for this partition
+    (:func:`store_tree`), if there is one that passes its checks
+    (:meth:`~dipctl.regions.HyperplaneTree.from_arrays`): :func:`partition_tree` then returns
+    it instead of building it (~6 ms a region). Returns whether it did."""
+    from dipctl import cache
+
+    p = partition
+    store = getattr(p, "_cache", None)
+    if store is None or "hyperplane_tree" in store:
+        return False
+    arrays = cache.load_derived(entry_path, "tree", tree_source(p))
+    if arrays is None:
+        return False
+    try:
+        tree = _regions.HyperplaneTree.from_arrays(arrays, p.n_regions, p.ntheta)
+    except ValueError:
+        return False  # (not used; the next store replaces it)
+    store["hyperplane_tree"] = tree
+    return True
+
+
+def store_tree(partition, entry_path) -> bool:
+    """Keep the partition's tree (built if needed) beside the cache entry ``entry_path``, so
+    that the next process to load this partition need not build it. False when the folder
+    cannot be written."""
+    from dipctl import cache
+
+    return cache.store_derived(entry_path, "tree", tree_source(partition),
+                               partition_tree(partition).to_arrays())
 
 
 def _face_rows(p):

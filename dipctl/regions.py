@@ -424,6 +424,30 @@ class HyperplaneTree:
     def n_filter(self) -> int:
         return self.filter_dims.shape[1]
 
+    def to_arrays(self) -> dict:
+        """The tree as a flat dict of arrays (``stats`` entries as ``"stats.<name>"``
+        numbers), for storing (:meth:`from_arrays` reads it back)."""
+        out = {name: np.asarray(getattr(self, name)) for name in _TREE_ARRAYS}
+        out.update({f"stats.{k}": v for k, v in self.stats.items()
+                    if isinstance(v, int | float) and not isinstance(v, bool)})
+        return out
+
+    @classmethod
+    def from_arrays(cls, d: dict, n_regions: int, ntheta: int) -> HyperplaneTree:
+        """The tree of :meth:`to_arrays`, for a partition of ``n_regions`` regions in
+        ``ntheta`` dimensions.
+
+        A stored tree is an input: every index the compiled search reads
+        (:func:`dipctl.fastlaw._run`) is checked to lie in range, every internal node to
+        point to later nodes (so a walk ends), each leaf's list to rise and each filter's
+        masks to have the length its breakpoints call for. Raises ValueError (the reason)
+        otherwise. What the checks cannot see, a region left off a list, only sends its
+        states to the nearest listed region within rounding or to the fallback: the
+        search still tests every candidate's own rows."""
+        a = _checked_tree(d, int(n_regions), int(ntheta))
+        stats = {k[6:]: np.asarray(v).item() for k, v in d.items() if k.startswith("stats.")}
+        return cls(stats=stats, **a)
+
     def walk(self, Y):
         """Leaf node of every point from its ``y = D θ``, vectorised: (n, m) -> (n,) int64.
 
@@ -506,6 +530,78 @@ class HyperplaneTree:
         offsets = np.asarray(offsets, dtype=np.int64)
         worst = pair_worst_slack(A, b, offsets, theta, point, region)
         return choose_from_pairs(point, region, worst, n, tol)
+
+
+#: The arrays of a HyperplaneTree (its fields but ``stats``).
+_TREE_ARRAYS = ("directions", "lo", "hi", "split_dim", "split_val", "left", "right",
+                "leaf_start", "leaf_stop", "items", "leaf_index", "filter_dims", "filter_words",
+                "filter_start", "filter_points", "mask_start", "masks")
+_TREE_FLOAT = ("directions", "lo", "hi", "split_val", "filter_points")
+
+
+def _checked_tree(d, n_regions, n):
+    """The arrays of a stored tree (see :meth:`HyperplaneTree.from_arrays`), typed and
+    checked; ValueError names the first problem."""
+    a = {}
+    for name in _TREE_ARRAYS:
+        if name not in d or isinstance(d[name], str):
+            raise ValueError(f"tree/{name} is missing")
+        v = np.asarray(d[name])
+        kinds = "f" if name in _TREE_FLOAT else ("u" if name == "masks" else "iu")
+        if v.dtype.kind not in kinds:
+            raise ValueError(f"tree/{name} has dtype {v.dtype}")
+        a[name] = np.ascontiguousarray(
+            v, dtype=np.float64 if name in _TREE_FLOAT else
+            (np.uint64 if name == "masks" else np.int64))
+        if name in _TREE_FLOAT and not np.isfinite(a[name]).all():
+            raise ValueError(f"tree/{name} holds NaN or infinite values")
+
+    def fail_unless(ok, what):
+        if not ok:
+            raise ValueError(f"tree: {what}")
+
+    D, sd = a["directions"], a["split_dim"]
+    fail_unless(D.ndim == 2 and D.shape[1] == n and len(D) >= 1, "directions' shape")
+    m, nodes = len(D), len(sd)
+    fail_unless(a["lo"].shape == a["hi"].shape == (n_regions, m), "lo/hi shape")
+    fail_unless(nodes >= 1 and all(a[k].shape == (nodes,) for k in (
+        "split_val", "left", "right", "leaf_start", "leaf_stop", "leaf_index")), "node arrays")
+    fail_unless(np.all((sd >= -1) & (sd < m)), "split_dim out of range")
+    inner = np.flatnonzero(sd >= 0)
+    for side in ("left", "right"):
+        ch = a[side][inner]
+        fail_unless(np.all((ch > inner) & (ch < nodes)), f"{side} not a later node")
+    leaves = np.flatnonzero(sd < 0)
+    L, fd = len(leaves), a["filter_dims"]
+    fail_unless(fd.ndim == 2 and len(fd) == L and fd.shape[1] >= 1, "filter_dims' shape")
+    fail_unless(np.array_equal(np.sort(a["leaf_index"][leaves]), np.arange(L)),
+                "leaf_index not a numbering of the leaves")
+    items, start, stop = a["items"], a["leaf_start"][leaves], a["leaf_stop"][leaves]
+    fail_unless(items.ndim == 1 and np.all((items >= 0) & (items < n_regions)),
+                "items out of range")
+    fail_unless(np.all((0 <= start) & (start <= stop) & (stop <= len(items))),
+                "a leaf's list out of range")
+    for s0, s1 in zip(start, stop, strict=True):
+        fail_unless(np.all(np.diff(items[s0:s1]) > 0), "a leaf's list does not rise")
+    nf = fd.shape[1]
+    words = a["filter_words"]
+    counts = np.zeros(L, dtype=np.int64)
+    counts[a["leaf_index"][leaves]] = stop - start
+    fail_unless(words.shape == (L,) and np.all(words >= np.maximum(1, -(-counts // 64))),
+                "filter_words too few for a leaf's list")
+    fail_unless(np.all((fd >= -1) & (fd < m)), "filter_dims out of range")
+    fs, ms, pts = a["filter_start"], a["mask_start"], a["filter_points"]
+    for name, x, top in (("filter_start", fs, len(pts)), ("mask_start", ms, len(a["masks"]))):
+        fail_unless(x.shape == (L * nf + 1,) and x[0] == 0 and x[-1] == top
+                    and np.all(np.diff(x) >= 0), f"{name} not a rising split of its array")
+    for li in range(L):
+        for slot in range(nf):
+            if fd[li, slot] < 0:
+                break  # (the search stops at the first unused slot)
+            f = li * nf + slot
+            fail_unless(ms[f + 1] - ms[f] == (fs[f + 1] - fs[f] + 1) * words[li],
+                        "a filter's masks do not match its breakpoints")
+    return a
 
 
 def pair_worst_slack(A, b, offsets, theta, point, region):

@@ -306,3 +306,94 @@ def test_overflowing_products_count_as_violated():
         assert law.locate_batch(x[None])[0] == -1
         assert law.nearest(x) == 0
     assert law.locate(np.zeros(2)) == 0
+
+
+# -- the tree kept beside the cache entry -----------------------------------------------------
+
+
+def _entry_of(part, folder):
+    """A cache entry holding ``part`` (its file path) and a BuildResult over it."""
+    from dipctl import cache
+    from dipctl.explicit import BuildResult
+    from dipctl.mpqp import Partition
+
+    key = cache.cache_key({"H": part.H}, {"seed": float(part.n_regions)})
+    entry = cache.get_or_build(folder, key, lambda: (part.to_arrays(), {"H": part.H}, {}))
+    loaded = Partition.from_arrays(entry.arrays)
+    return entry.path, BuildResult(partition=loaded, problem=None, key=key, path=entry.path,
+                                   cache_hit=True, load_seconds=0.0, provenance={})
+
+
+def test_a_stored_tree_comes_back_whole_and_searches_alike(random_parts, tmp_path,
+                                                           monkeypatch):
+    from dipctl import cache
+    from dipctl.explicit import ExplicitLaw
+
+    part = random_parts[0]
+    assert part.n_regions > fastlaw._MAX_SEQUENTIAL  # (the tree is used)
+    path, first = _entry_of(part, tmp_path)
+    fast = ExplicitLaw(partition=first.partition, problem=None, build=first).fast
+    assert fast.uses_tree and cache.derived_path(path, "tree").exists()
+    built = fastlaw.partition_tree(first.partition)
+    # A fresh process would load the partition again: its tree now comes from the file.
+    _, again = _entry_of(part, tmp_path)
+    monkeypatch.setattr(fastlaw._regions.HyperplaneTree, "build", None)  # (a build would fail)
+    fast2 = ExplicitLaw(partition=again.partition, problem=None, build=again).fast
+    stored = fastlaw.partition_tree(again.partition)
+    assert stored is not built
+    for name in fastlaw._regions._TREE_ARRAYS:
+        np.testing.assert_array_equal(getattr(stored, name), getattr(built, name))
+    X = states(part, 5000)
+    np.testing.assert_array_equal(fast2.locate_batch(X), fast.locate_batch(X))
+    np.testing.assert_array_equal(fast2.u0_batch(X), fast.u0_batch(X))
+
+
+def test_a_stored_tree_is_used_only_for_its_own_partition(random_parts, tmp_path):
+    from dipctl import cache
+    from dipctl.mpqp import Partition
+
+    part = random_parts[1]
+    path, res = _entry_of(part, tmp_path)
+    assert fastlaw.store_tree(res.partition, path)
+    fresh = lambda: Partition.from_arrays(cache.load_entry(path).arrays)  # noqa: E731
+    assert fastlaw.load_tree(fresh(), path)
+    other = fresh()
+    other.b[0] += 1e-9  # (one number of the rows the tree is built from)
+    assert not fastlaw.load_tree(other, path)
+    tree_file = cache.derived_path(path, "tree")
+    tree_file.write_bytes(b"not an HDF5 file")
+    assert not fastlaw.load_tree(fresh(), path)
+    assert fastlaw.store_tree(res.partition, path) and fastlaw.load_tree(fresh(), path)
+    # Only the entry is listed; clearing the entry removes its tree too.
+    assert [e["key"] for e in cache.list_entries(tmp_path)] == [path.stem]
+    assert cache.find_entry(tmp_path, path.stem[:6]) == path
+    assert cache.clear(tmp_path, [path.stem]) == 2 and not tree_file.exists()
+
+
+def _tree_arrays(random_parts):
+    return fastlaw.partition_tree(random_parts[2]).to_arrays()
+
+
+@pytest.mark.parametrize("doctor, reason", [
+    (lambda a: a.update(items=a["items"] + 10**6), "items out of range"),
+    (lambda a: a["left"].__setitem__(0, 0), "left not a later node"),
+    (lambda a: a["right"].__setitem__(0, 10**6), "right not a later node"),
+    (lambda a: a["split_dim"].__setitem__(0, 99), "split_dim out of range"),
+    (lambda a: a["items"].__setitem__(slice(0, 2), a["items"][[1, 0]]), "does not rise"),
+    (lambda a: a.update(masks=a["masks"][:-1]), "mask_start"),
+    (lambda a: a.update(filter_words=np.zeros_like(a["filter_words"])), "filter_words"),
+    (lambda a: a["filter_dims"].__setitem__((0, 0), 99), "filter_dims out of range"),
+    (lambda a: a["directions"].__setitem__((0, 0), np.nan), "NaN"),
+    (lambda a: a.update(items=a["items"].astype(float)), "dtype"),
+    (lambda a: a.pop("masks"), "missing"),
+    (lambda a: a["leaf_stop"].__setitem__(-1, 10**9), "a leaf's list out of range"),
+    (lambda a: a["leaf_index"].__setitem__(-1, 0), "leaf_index"),
+])
+def test_a_stored_tree_that_could_misdirect_the_search_is_refused(random_parts, doctor,
+                                                                  reason):
+    arrays = {k: np.array(v, copy=True) for k, v in _tree_arrays(random_parts).items()}
+    p = random_parts[2]
+    fastlaw._regions.HyperplaneTree.from_arrays(dict(arrays), p.n_regions, p.ntheta)  # (fine)
+    doctor(arrays)
+    with pytest.raises(ValueError, match=reason):
+        fastlaw._regions.HyperplaneTree.from_arrays(arrays, p.n_regions, p.ntheta)
