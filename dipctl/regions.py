@@ -94,6 +94,30 @@ def _worst_slacks(At, b, starts, theta):
 _TIE = 1e-12
 
 
+def mirror_twins(A, b, offsets) -> np.ndarray:
+    """For each region k, an earlier region j whose rows are k's negated, bit for bit
+    (``A_k = -A_j``, ``b_k = b_j``: the mirror image -P_j of a symmetric problem's region,
+    :mod:`dipctl.mpqp.symmetry`), else -1: shape (n_regions,) int64.
+
+    ``A`` (rows, n) float64, C order; ``b`` (rows,); ``offsets`` (n_regions + 1,)."""
+    A = np.ascontiguousarray(A, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    out = np.full(len(offsets) - 1, -1, dtype=np.int64)
+    seen: dict = {}  # (row count, the b bytes) -> the regions with them (a twin has the same b)
+    for k in range(len(out)):
+        lo, hi = offsets[k], offsets[k + 1]
+        sig = (int(hi - lo), b[lo:hi].tobytes())
+        mine = A[lo:hi].view(np.uint64)
+        # (bits, not ==: -0.0 == 0.0, and the twin's negation must give these bits)
+        for j in seen.get(sig, ()):
+            if np.array_equal((-A[offsets[j] : offsets[j + 1]]).view(np.uint64), mine):
+                out[k] = j
+                break
+        seen.setdefault(sig, []).append(k)
+    return out
+
+
 def choose_region(worst, tol):
     """Pick a region for each point from the smallest slack of each candidate region.
 
@@ -695,9 +719,18 @@ def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
     m, n = D.shape
     DD = np.vstack([D, -D])  # (2m, n)
     bound = np.empty((n_regions, 2 * m))
-    stats = {"qhull_failed": 0, "loose": 0, "lps": 0}
+    stats = {"qhull_failed": 0, "loose": 0, "lps": 0, "mirrored": 0}
     box_bound = np.abs(DD).sum(axis=1) * xbound
+    # A region whose rows are an earlier one's negated (a symmetric problem's mirror image:
+    # half the regions) is that region through θ -> -θ: its bound along d is the twin's along
+    # -d, with the same certificate (λ for -d on the twin is λ for d here), so no solve.
+    twins = mirror_twins(As, bs, offsets)
+    half = np.r_[m : 2 * m, 0:m]  # DD[half[q]] = -DD[q]
     for i in range(n_regions):
+        if twins[i] >= 0:
+            bound[i] = bound[twins[i], half]
+            stats["mirrored"] += 1
+            continue
         a, e = int(offsets[i]), int(offsets[i + 1])
         Ar, br = As[a:e], bs[a:e]
         bx = br + expand

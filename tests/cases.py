@@ -19,6 +19,19 @@ def random_partition(seed, nz=4, ntheta=3, m=14):
     return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
 
 
+def symmetric_partition(seed=3, nz=4, ntheta=3, m=8):
+    """A random mpQP whose rows come in mirror pairs (G, W, S) and (-G, W, -S), c = 0, the box
+    centred on 0: the engine stores half its regions as mirror images."""
+    rng = np.random.default_rng(seed)
+    R = rng.standard_normal((nz, nz))
+    H = R @ R.T + nz * np.eye(nz)
+    F = rng.standard_normal((nz, ntheta))
+    G0, S0 = rng.standard_normal((m, nz)), rng.standard_normal((m, ntheta))
+    W0 = rng.uniform(0.2, 1.0, m)
+    G, W, S = np.vstack([G0, -G0]), np.concatenate([W0, W0]), np.vstack([S0, -S0])
+    return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
+
+
 def facet_points(p, push=0.0):
     """Each region's Chebyshev centre projected onto each of its facets (on a shared facet, or
     in the tolerance band of a neighbour), moved outwards by ``push`` (scaled units)."""

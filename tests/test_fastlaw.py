@@ -397,3 +397,20 @@ def test_a_stored_tree_that_could_misdirect_the_search_is_refused(random_parts, 
     doctor(arrays)
     with pytest.raises(ValueError, match=reason):
         fastlaw._regions.HyperplaneTree.from_arrays(arrays, p.n_regions, p.ntheta)
+
+
+def test_a_symmetric_partitions_mirrored_intervals_still_hold_every_region():
+    """Half the regions of a symmetric problem get their tree intervals from their mirror
+    twin's (no solve): the search must still find every region, on shared facets and just
+    outside them too."""
+    from cases import symmetric_partition
+
+    from dipctl.regions import mirror_twins
+
+    p = symmetric_partition()
+    twins = mirror_twins(p.A, p.b, p.offsets)
+    assert (twins >= 0).sum() >= p.n_regions // 2 - 1 and p.n_regions > fastlaw._MAX_SEQUENTIAL
+    law = FastLaw(p)
+    assert law.uses_tree and fastlaw.partition_tree(p).stats["mirrored"] == (twins >= 0).sum()
+    for X in (states(p, 4000), facet_points(p), facet_points(p, push=0.5 * LOCATE_EPS)):
+        np.testing.assert_array_equal(law.locate_batch(X), p.locate(X))

@@ -7,23 +7,10 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-from cases import random_partition
+from cases import random_partition, symmetric_partition
 
-from dipctl import cache, solve_mpqp
+from dipctl import cache
 from dipctl.mpqp.compact import compact_rows, expand_rows
-
-
-def _symmetric_partition(seed=3, nz=4, ntheta=3, m=8):
-    """A random mpQP whose rows come in mirror pairs (G, W, S) and (-G, W, -S), c = 0, the box
-    centred on 0: the engine stores half its regions as mirror images."""
-    rng = np.random.default_rng(seed)
-    R = rng.standard_normal((nz, nz))
-    H = R @ R.T + nz * np.eye(nz)
-    F = rng.standard_normal((nz, ntheta))
-    G0, S0 = rng.standard_normal((m, nz)), rng.standard_normal((m, ntheta))
-    W0 = rng.uniform(0.2, 1.0, m)
-    G, W, S = np.vstack([G0, -G0]), np.concatenate([W0, W0]), np.vstack([S0, -S0])
-    return solve_mpqp(H, F, G, W, S, -np.ones(ntheta), np.ones(ntheta), tol=1e-6)
 
 
 def _same(a, b):
@@ -34,7 +21,7 @@ def _same(a, b):
 
 @pytest.fixture(scope="module")
 def symmetric():
-    return _symmetric_partition().to_arrays()
+    return symmetric_partition().to_arrays()
 
 
 @pytest.fixture(scope="module")

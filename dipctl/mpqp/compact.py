@@ -27,6 +27,7 @@ from dipctl.mpqp import critical_region
 from dipctl.mpqp.cleanup import _BOX_ROWS, _ONES
 from dipctl.mpqp.licq import _licq_factor
 from dipctl.mpqp.normalise import _normalise
+from dipctl.regions import mirror_twins
 
 #: The arrays a compact partition needs besides its rows.
 _NEEDS = ("A", "b", "offsets", "active", "H", "F", "G", "W", "S", "c", "lower", "upper")
@@ -63,19 +64,13 @@ def compact_rows(arrays: dict) -> dict:
     keys = np.concatenate([np.zeros(0, dtype=np.uint64)] + [
         _hashed(_bits(A[i : i + _BLOCK], b[i : i + _BLOCK])) for i in range(0, len(b), _BLOCK)])
     picks, raw = [], []
-    seen = {}  # (row count, the b bytes) -> the regions with them (a twin has the same b)
+    twins = mirror_twins(A, b, offs)
     for r in range(k):
-        Ar = A[offs[r] : offs[r + 1]]
-        sig = (len(Ar), b[offs[r] : offs[r + 1]].tobytes())
-        # (bit for bit: == would take -0.0 for 0.0, and the twin's negation must give these)
-        j = next((j for j in seen.get(sig, ())
-                  if np.array_equal((-A[offs[j] : offs[j + 1]]).view(np.uint64),
-                                    Ar.view(np.uint64))), None)
-        seen.setdefault(sig, []).append(r)
-        if j is not None:
-            twin[r] = j
+        if twins[r] >= 0:
+            twin[r] = twins[r]
             continue
-        pick = rows.pick(r, _bits(Ar, b[offs[r] : offs[r + 1]]), keys[offs[r] : offs[r + 1]])
+        lo, hi = offs[r], offs[r + 1]
+        pick = rows.pick(r, _bits(A[lo:hi], b[lo:hi]), keys[lo:hi])
         if pick is None:
             twin[r] = _RAW
             raw.append(r)
