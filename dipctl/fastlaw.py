@@ -107,15 +107,17 @@ def partition_tree(partition, **options) -> _regions.HyperplaneTree:
 
 #: Version of what :func:`partition_tree` builds from a partition: part of the name a stored
 #: tree is kept under (:func:`tree_source`). Bump when the tree's build changes.
-TREE_VERSION = "2"
+TREE_VERSION = "3"
 
 
 def tree_source(partition) -> str:
-    """What a partition's tree is computed from, as one string: the tree's version and a
-    SHA-256 of the arrays its build reads (rows, offsets, box, centres, tolerance)."""
+    """What a partition's tree and row order are computed from, as one string: the tree's
+    version and a SHA-256 of the arrays their builds read (rows, offsets, box, centres,
+    bounding boxes, tolerance)."""
     p = partition
     h = hashlib.sha256(f"hyperplane-tree {TREE_VERSION}".encode())
-    for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, [float(p.tol)]):
+    for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, p.bbox,
+              [float(p.tol)]):
         a = np.ascontiguousarray(x, dtype=np.int64 if x is p.offsets else np.float64)
         h.update(str(a.shape).encode())
         h.update(memoryview(a).cast("B"))
@@ -125,8 +127,10 @@ def tree_source(partition) -> str:
 def load_tree(partition, entry_path) -> bool:
     """Adopt the tree stored beside the cache entry ``entry_path`` for this partition
     (:func:`store_tree`), if there is one that passes its checks
-    (:meth:`~dipctl.regions.HyperplaneTree.from_arrays`): :func:`partition_tree` then returns
-    it instead of building it (~6 ms a region). Returns whether it did."""
+    (:meth:`~dipctl.regions.HyperplaneTree.from_arrays`), with the row order of every region
+    (:func:`row_orders`, checked by :func:`_checked_row_order`): :func:`partition_tree` then
+    returns it instead of building it (~3-6 ms a region), and packing skips the rows'
+    ranking (~0.3 ms a region). Returns whether it did."""
     from dipctl import cache
 
     p = partition
@@ -137,10 +141,13 @@ def load_tree(partition, entry_path) -> bool:
     if arrays is None:
         return False
     try:
-        tree = _regions.HyperplaneTree.from_arrays(arrays, p.n_regions, p.ntheta)
+        tree = _regions.HyperplaneTree.from_arrays(
+            {k: v for k, v in arrays.items() if k != "row_order"}, p.n_regions, p.ntheta)
+        rows = _checked_row_order(p, arrays.get("row_order"))
     except ValueError:
         return False  # (not used; the next store replaces it)
     store["hyperplane_tree"] = tree
+    store["fastlaw_row_order"] = rows
     return True
 
 
@@ -150,8 +157,12 @@ def store_tree(partition, entry_path) -> bool:
     cannot be written."""
     from dipctl import cache
 
-    return cache.store_derived(entry_path, "tree", tree_source(partition),
-                               partition_tree(partition).to_arrays())
+    p = partition
+    region = np.repeat(np.arange(p.n_regions), np.diff(p.offsets))
+    local = row_orders(p) - p.offsets[:-1][region]  # (within each region: ~140 rows < 2^16)
+    arrays = partition_tree(p).to_arrays()
+    arrays["row_order"] = local.astype(np.uint16 if local.max(initial=0) < 2**16 else np.int64)
+    return cache.store_derived(entry_path, "tree", tree_source(p), arrays)
 
 
 def _face_rows(p):
@@ -246,16 +257,65 @@ def _one_leaf(k, n):
                 mask_start=np.zeros(2, i64), masks=np.zeros(0, np.uint64))
 
 
+def row_orders(partition):
+    """Every region's rows in the order of :func:`_row_order`, stacked: (total_rows,) int64
+    indices into ``partition.A`` (region r's are positions ``offsets[r]:offsets[r + 1]``).
+    Kept in the partition's cache (and stored with its tree: :func:`store_tree`)."""
+    p = partition
+    cache = getattr(p, "_cache", None)
+    if cache is not None and "fastlaw_row_order" in cache:
+        return cache["fastlaw_row_order"]
+    face = _face_rows(p)
+    k = int(p.n_regions)
+    rows = (np.concatenate([_row_order(p, r, face)[0] for r in range(k)]) if k
+            else np.zeros(0, dtype=np.int64))
+    if cache is not None:
+        cache["fastlaw_row_order"] = rows
+    return rows
+
+
+def _nonface_counts(p, face):
+    """How many of each region's rows are not box faces: (n_regions,) int64."""
+    c = np.concatenate([[0], np.cumsum(~face, dtype=np.int64)])
+    offs = np.asarray(p.offsets, dtype=np.int64)
+    return c[offs[1:]] - c[offs[:-1]]
+
+
+def _checked_row_order(p, local):
+    """The stacked row order from its stored form ``local`` (each row's position within its
+    region, uint16), checked: each region's a permutation of its own rows, the box faces
+    (:func:`_face_rows`) last, as :func:`_row_order` puts them (the search skips a region's
+    rows from its first face on for a state in the box, so a face put early would skip a row
+    that matters). ValueError otherwise."""
+    offs = np.asarray(p.offsets, dtype=np.int64)
+    counts = np.diff(offs)
+    local = np.asarray(local)
+    if local.dtype.kind not in "iu" or local.shape != (int(offs[-1]),):
+        raise ValueError("tree: row_order has the wrong shape or dtype")
+    region = np.repeat(np.arange(len(counts)), counts)
+    local = local.astype(np.int64)
+    if np.any((local < 0) | (local >= counts[region])):
+        raise ValueError("tree: row_order out of range")
+    rows = offs[region] + local
+    if np.any(np.bincount(rows, minlength=len(rows)) != 1):
+        raise ValueError("tree: row_order is not a permutation of each region's rows")
+    face = _face_rows(p)
+    nonface = _nonface_counts(p, face)
+    at = np.arange(len(rows)) - offs[region]  # (each position within its region)
+    if np.any(face[rows] != (at >= nonface[region])):
+        raise ValueError("tree: row_order does not put the box faces last")
+    return rows
+
+
 def _pack(p, tree):
     """Pack a partition, its u0 laws and its tree (None: one leaf listing every region)."""
     n, k = int(p.ntheta), int(p.n_regions)
     parts = _one_leaf(k, n) if tree is None else {f: getattr(tree, f) for f in _TREE_PARTS}
-    face = _face_rows(p)
-    orders = [_row_order(p, r, face) for r in range(k)]
-    rows = np.concatenate([o[0] for o in orders]) if k else np.zeros(0, dtype=np.int64)
+    rows = row_orders(p)
+    nonface = _nonface_counts(p, _face_rows(p))
     parts.update(A=p.A[rows], bt=p.b[rows] + _TIE, F0=p.law_F[:, 0, :], g0=p.law_g[:, 0],
                  lower=p.lower, upper=p.upper, eps=[_regions.LOCATE_EPS], offsets=p.offsets,
-                 core=p.offsets[:-1] + np.array([o[1] for o in orders], dtype=np.int64))
+                 core=p.offsets[:-1] + nonface)
     H = np.zeros(_H_LEN, dtype=np.int64)
     H[0], H[1] = n, parts["filter_dims"].shape[1]
     H[2] = int(parts["filter_words"].max())

@@ -343,6 +343,10 @@ def test_a_stored_tree_comes_back_whole_and_searches_alike(random_parts, tmp_pat
     assert stored is not built
     for name in fastlaw._regions._TREE_ARRAYS:
         np.testing.assert_array_equal(getattr(stored, name), getattr(built, name))
+    np.testing.assert_array_equal(fastlaw.row_orders(again.partition),
+                                  fastlaw.row_orders(first.partition))
+    for name in ("F", "I", "U", "H"):  # (what the compiled search reads: the same)
+        np.testing.assert_array_equal(getattr(fast2._packed, name), getattr(fast._packed, name))
     X = states(part, 5000)
     np.testing.assert_array_equal(fast2.locate_batch(X), fast.locate_batch(X))
     np.testing.assert_array_equal(fast2.u0_batch(X), fast.u0_batch(X))
@@ -414,3 +418,26 @@ def test_a_symmetric_partitions_mirrored_intervals_still_hold_every_region():
     assert law.uses_tree and fastlaw.partition_tree(p).stats["mirrored"] == (twins >= 0).sum()
     for X in (states(p, 4000), facet_points(p), facet_points(p, push=0.5 * LOCATE_EPS)):
         np.testing.assert_array_equal(law.locate_batch(X), p.locate(X))
+
+
+def test_a_stored_row_order_that_could_skip_a_row_is_refused(random_parts):
+    p = random_parts[2]
+    face = fastlaw._face_rows(p)
+    assert face.any()
+    region = np.repeat(np.arange(p.n_regions), np.diff(p.offsets))
+    good = fastlaw.row_orders(p) - p.offsets[region]
+    np.testing.assert_array_equal(fastlaw._checked_row_order(p, good.astype(np.uint16)),
+                                  fastlaw.row_orders(p))
+    r = int(region[np.flatnonzero(face)[0]])  # a region with a box face
+    lo, hi = p.offsets[r], p.offsets[r + 1]
+    doctored = {
+        "out of range": lambda x: x.__setitem__(lo, hi - lo),
+        "not a permutation": lambda x: x.__setitem__(lo, x[lo + 1]),
+        "box faces last": lambda x: x.__setitem__(slice(lo, hi), x[lo:hi][::-1]),
+        "wrong shape": lambda x: x.resize(len(x) - 1, refcheck=False),
+    }
+    for reason, change in doctored.items():
+        x = good.copy()
+        change(x)
+        with pytest.raises(ValueError, match=reason):
+            fastlaw._checked_row_order(p, x)
