@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from dipctl import cache
 from dipctl import regions as _regions
 
 __all__ = ["FastLaw", "load_tree", "partition_tree", "store_tree", "tree_source"]
@@ -95,13 +96,13 @@ def partition_tree(partition, **options) -> _regions.HyperplaneTree:
     nothing but the partition). ``options`` (keyword arguments of
     :meth:`HyperplaneTree.build`) give a fresh tree, not cached."""
     p = partition
-    cache = getattr(p, "_cache", None)
-    if not options and cache is not None and "hyperplane_tree" in cache:
-        return cache["hyperplane_tree"]
+    memo = getattr(p, "_cache", None)
+    if not options and memo is not None and "hyperplane_tree" in memo:
+        return memo["hyperplane_tree"]
     tree = _regions.HyperplaneTree.build(p.A, p.b, p.offsets, p.lower, p.upper,
                                          p.chebyshev_centre, p.tol, **options)
-    if not options and cache is not None:
-        cache["hyperplane_tree"] = tree
+    if not options and memo is not None:
+        memo["hyperplane_tree"] = tree
     return tree
 
 
@@ -131,8 +132,6 @@ def load_tree(partition, entry_path) -> bool:
     (:func:`row_orders`, checked by :func:`_checked_row_order`): :func:`partition_tree` then
     returns it instead of building it (~3-6 ms a region), and packing skips the rows'
     ranking (~0.3 ms a region). Returns whether it did."""
-    from dipctl import cache
-
     p = partition
     store = getattr(p, "_cache", None)
     if store is None or "hyperplane_tree" in store:
@@ -155,8 +154,6 @@ def store_tree(partition, entry_path) -> bool:
     """Keep the partition's tree (built if needed) beside the cache entry ``entry_path``, so
     that the next process to load this partition need not build it. False when the folder
     cannot be written."""
-    from dipctl import cache
-
     p = partition
     region = np.repeat(np.arange(p.n_regions), np.diff(p.offsets))
     local = row_orders(p) - p.offsets[:-1][region]  # (within each region: ~140 rows < 2^16)
@@ -262,15 +259,15 @@ def row_orders(partition):
     indices into ``partition.A`` (region r's are positions ``offsets[r]:offsets[r + 1]``).
     Kept in the partition's cache (and stored with its tree: :func:`store_tree`)."""
     p = partition
-    cache = getattr(p, "_cache", None)
-    if cache is not None and "fastlaw_row_order" in cache:
-        return cache["fastlaw_row_order"]
+    memo = getattr(p, "_cache", None)
+    if memo is not None and "fastlaw_row_order" in memo:
+        return memo["fastlaw_row_order"]
     face = _face_rows(p)
     k = int(p.n_regions)
     rows = (np.concatenate([_row_order(p, r, face)[0] for r in range(k)]) if k
             else np.zeros(0, dtype=np.int64))
-    if cache is not None:
-        cache["fastlaw_row_order"] = rows
+    if memo is not None:
+        memo["fastlaw_row_order"] = rows
     return rows
 
 
@@ -334,14 +331,14 @@ def _packed(p, max_sequential, tree_options):
     partition's cache unless the tree is a custom one (it holds no buffers: several
     FastLaws, in several threads, share it)."""
     use_tree = p.n_regions > max_sequential
-    cache = getattr(p, "_cache", None)
+    memo = getattr(p, "_cache", None)
     key = ("fastlaw_packed", use_tree)
-    if not tree_options and cache is not None and key in cache:
-        return cache[key], use_tree
+    if not tree_options and memo is not None and key in memo:
+        return memo[key], use_tree
     tree = partition_tree(p, **(tree_options or {})) if use_tree else None
     packed = _pack(p, tree)
-    if not tree_options and cache is not None:
-        cache[key] = packed
+    if not tree_options and memo is not None:
+        memo[key] = packed
     return packed, use_tree
 
 
