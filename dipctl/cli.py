@@ -885,11 +885,24 @@ def cache_info(key: Annotated[str, typer.Argument(help="Cache key, a unique pref
            "coverage_lower": stats.get("coverage_lower"),
            "coverage_met": stats.get("coverage_met"),
            "file_bytes": path.stat().st_size if path.exists() else None,
+           # the explicit law's search tree kept beside it (docs/cache-format.md), if any
+           "tree_file_bytes": _derived_bytes(path, "tree"),
            "provenance": prov}
     if as_json:
         _emit_json(doc)
     else:
         _out().print_json(json.dumps(json_safe(doc), default=str))
+
+
+def _derived_bytes(path, name):
+    """Size of the derived file ``name`` beside the entry ``path``, None if there is none."""
+    from dipctl import cache
+
+    try:
+        derived = cache.derived_path(path, name)
+    except ValueError:  # (a path that is not named <key>.h5)
+        return None
+    return derived.stat().st_size if derived.exists() else None
 
 
 @cache_app.command("export")

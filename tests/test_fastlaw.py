@@ -10,6 +10,7 @@ box, non-finite.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -368,7 +369,15 @@ def test_a_stored_tree_is_used_only_for_its_own_partition(random_parts, tmp_path
     tree_file.write_bytes(b"not an HDF5 file")
     assert not fastlaw.load_tree(fresh(), path)
     assert fastlaw.store_tree(res.partition, path) and fastlaw.load_tree(fresh(), path)
-    # Only the entry is listed; clearing the entry removes its tree too.
+    # cache info shows the tree file's size; only the entry is listed; clearing the entry
+    # removes its tree too.
+    from typer.testing import CliRunner
+
+    from dipctl.cli import app
+
+    info = CliRunner().invoke(app, ["cache", "info", path.stem, "--cache-dir", str(tmp_path),
+                                    "--json"])
+    assert json.loads(info.stdout)["tree_file_bytes"] == tree_file.stat().st_size > 0
     assert [e["key"] for e in cache.list_entries(tmp_path)] == [path.stem]
     assert cache.find_entry(tmp_path, path.stem[:6]) == path
     assert cache.clear(tmp_path, [path.stem]) == 2 and not tree_file.exists()
