@@ -325,6 +325,40 @@ def test_random_cache_mutations_are_rejected_in_one_line_or_harmless(good_file, 
     assert part.n_regions == 19
 
 
+COMPACT_NAMES = ["rows_twin", "rows_pick", "rows_raw_A", "rows_raw_b", "rows_sha256",
+                 "offsets", "active"]
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(COMPACT_NAMES), st.sampled_from(sorted(MUTATIONS)),
+                          st.integers(0, 2**32 - 1)), min_size=1, max_size=2))
+def test_random_mutations_of_the_stored_row_sources_are_rejected_in_one_line_or_harmless(
+        good_file, tmp_path, changes):
+    """The rows as the file stores them (by their sources, dipctl.mpqp.compact), doctored with
+    the checksum recomputed: refused in one line, or they recompute to the engine's rows."""
+    from dipctl.mpqp.compact import compact_rows
+
+    entry = cache.load_entry(good_file)
+    arrays = compact_rows(entry.arrays)
+    assert "rows_twin" in arrays
+    for name, kind, seed in changes:
+        arrays[name] = MUTATIONS[kind](arrays[name], np.random.default_rng(seed))
+    path = tmp_path / good_file.name
+    cache._write(tmp_path / "doctor.tmp", entry.key, arrays, entry.problem, entry.provenance)
+    os.replace(tmp_path / "doctor.tmp", path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            back = cache.load_entry(path)
+            cache_check.check_entry(back)
+        except CacheCorrupt as exc:
+            assert "\n" not in str(exc) and str(path) in str(exc)
+            return
+    for name in ("A", "b"):  # (passed: then these are the engine's rows, bit for bit)
+        np.testing.assert_array_equal(back.arrays[name], entry.arrays[name])
+
+
 @settings(max_examples=25, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), min_size=1, max_size=8))
