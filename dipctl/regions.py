@@ -611,8 +611,10 @@ def _checked_tree(d, n_regions, n):
     words = a["filter_words"]
     counts = np.zeros(L, dtype=np.int64)
     counts[a["leaf_index"][leaves]] = stop - start
-    fail_unless(words.shape == (L,) and np.all(words >= np.maximum(1, -(-counts // 64))),
-                "filter_words too few for a leaf's list")
+    # (exactly the words a leaf's list needs, as the build makes them: the search's mask
+    # buffer is as long as the largest, and it loops over a leaf's words)
+    fail_unless(words.shape == (L,) and np.array_equal(words, np.maximum(1, -(-counts // 64))),
+                "filter_words do not fit the leaves' lists")
     fail_unless(np.all((fd >= -1) & (fd < m)), "filter_dims out of range")
     fs, ms, pts = a["filter_start"], a["mask_start"], a["filter_points"]
     for name, x, top in (("filter_start", fs, len(pts)), ("mask_start", ms, len(a["masks"]))):

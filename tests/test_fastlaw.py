@@ -395,6 +395,7 @@ def _tree_arrays(random_parts):
     (lambda a: a["items"].__setitem__(slice(0, 2), a["items"][[1, 0]]), "does not rise"),
     (lambda a: a.update(masks=a["masks"][:-1]), "mask_start"),
     (lambda a: a.update(filter_words=np.zeros_like(a["filter_words"])), "filter_words"),
+    (lambda a: a.update(filter_words=a["filter_words"] + 10**9), "filter_words"),
     (lambda a: a["filter_dims"].__setitem__((0, 0), 99), "filter_dims out of range"),
     (lambda a: a["directions"].__setitem__((0, 0), np.nan), "NaN"),
     (lambda a: a.update(items=a["items"].astype(float)), "dtype"),

@@ -145,7 +145,7 @@ def expand_rows(arrays: dict) -> dict:
             Ac, bc = rows.candidates(r)
             p = pick[at_pick : at_pick + hi - lo]
             at_pick += hi - lo
-            if len(p) != hi - lo or (len(p) and p.max() >= len(bc)):
+            if len(p) != hi - lo or (len(p) and (p.min() < 0 or p.max() >= len(bc))):
                 raise ValueError(f"region {r}: row positions out of range")
             A[lo:hi], b[lo:hi] = Ac[p], bc[p]
         elif t == _RAW:
