@@ -744,7 +744,7 @@ def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
             V = _region_vertices(Ar, br, centres[i])
         except Exception:  # noqa: BLE001 - qhull errors: degenerate or unbounded input
             stats["qhull_failed"] += 1
-            bound[i] = np.minimum([_lp_bound(Ar, bx, d, xbound, stats) for d in DD], box_bound)
+            bound[i] = np.minimum(_lp_bounds_all(Ar, bx, DD, xbound, stats), box_bound)
             continue
         vals = V @ DD.T  # (k, 2m)
         best = np.argmax(vals, axis=0)  # extreme vertex per direction
@@ -775,6 +775,56 @@ def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
                 bnd[q] = min(bnd[q], _lp_bound(Ar, bx, DD[q], xbound, stats))
         bound[i] = np.minimum(bnd, box_bound)
     return bound[:, :m], -bound[:, m:], stats
+
+
+#: A direction's bound from daqp's multipliers within this of the LP's own maximum is not
+#: tightened further by a least-squares fit of the active rows' multipliers (it cannot gain
+#: more than this; the bound is certified either way).
+_TIGHT = 1e-9
+
+
+def _lp_bounds_all(Ar, br, DD, xbound, stats):
+    """Certified upper bounds of d · x over {Ar x <= br} (in the box) for every row d of
+    ``DD`` (q, n): (q,). As :func:`_lp_bound` for each, but the q LPs share one daqp workspace,
+    each starting from the active set the last one ended with (the rows are the same, only the
+    cost changes: ~3x fewer iterations), their dual bounds are formed at once, and the
+    multipliers are refitted on the active rows (NNLS) only where daqp's leave the bound more
+    than _TIGHT above the LP's maximum."""
+    import daqp
+    from scipy.optimize import nnls
+
+    k, n = Ar.shape
+    q = len(DD)
+    box = np.abs(DD).sum(axis=1) * xbound
+    X, lam, solved = np.zeros((q, n)), np.zeros((q, k)), np.zeros(q, dtype=bool)
+    low, sense = np.full(k, -1e30), np.zeros(k, dtype=np.int32)
+    model = daqp.Model()
+    model.settings = {"eps_prox": 1e-2}
+    for i in range(q):
+        stats["lps"] += 1
+        if i == 0:
+            model.setup(np.zeros((n, n)), -DD[i], Ar, br, low, sense)
+        else:
+            model.update(f=-DD[i])
+        x, _, flag, info = model.solve()
+        if flag != 1:  # (from scratch, as _lp_bound)
+            x, _, flag, info = daqp.solve(np.zeros((n, n)), -DD[i], Ar, br, low, sense,
+                                          eps_prox=1e-2)
+        if flag == 1:
+            X[i], lam[i], solved[i] = x, info["lam"], True
+    lam = np.maximum(lam, 0.0)
+    bnd = lam @ br + np.abs(DD - lam @ Ar).sum(axis=1) * xbound
+    bnd += 1e-13 * (1.0 + np.abs(bnd))
+    reach = np.einsum("ij,ij->i", DD, X)  # (each LP's own maximum, a feasible point's)
+    for i in np.flatnonzero(solved & (bnd > reach + _TIGHT * (1.0 + np.abs(reach)))):
+        # daqp's multipliers can be loose on thin slabs: the rows active at its point, by NNLS.
+        act = np.flatnonzero(br - Ar @ X[i] <= 1e-7)
+        if len(act):
+            lam_a, _ = nnls(Ar[act].T, DD[i])
+            full = np.zeros(k)
+            full[act] = lam_a
+            bnd[i] = min(bnd[i], _dual_bound(Ar, br, DD[i], full, xbound))
+    return np.where(solved, np.minimum(bnd, box), box)
 
 
 def _lp_bound(Ar, br, d, xbound, stats):

@@ -451,3 +451,39 @@ def test_a_stored_row_order_that_could_skip_a_row_is_refused(random_parts):
         change(x)
         with pytest.raises(ValueError, match=reason):
             fastlaw._checked_row_order(p, x)
+
+
+@pytest.mark.parametrize("which", ["random", "symmetric"])
+def test_the_lp_certified_intervals_hold_every_region(random_parts, monkeypatch, which):
+    """Sliver regions of many rows get their tree intervals from LPs in one warm daqp workspace
+    (regions._lp_bounds_all) instead of their vertices: forced here for every region. Each
+    interval must contain the region (checked at its centre and its facets' points, and
+    against an exact LP by scipy's HiGHS for a few, where it must also be tight), and the
+    search must find every region."""
+    from cases import symmetric_partition
+    from scipy.optimize import linprog
+
+    from dipctl import regions
+
+    p = random_parts[0] if which == "random" else symmetric_partition()
+    monkeypatch.setattr(regions, "_QHULL_MAX_ROWS", 0)
+    tree = fastlaw.partition_tree(p, n_normals=16)  # (options: a fresh tree, not the memo's)
+    assert tree.stats["qhull_failed"] == p.n_regions - tree.stats["mirrored"] > 0
+    pts = np.vstack([p.chebyshev_centre, facet_points(p)])
+    Y = pts @ tree.directions.T
+    owner = p.locate(pts)
+    inside = owner >= 0
+    assert np.all(Y[inside] <= tree.hi[owner[inside]] + 1e-12)
+    assert np.all(Y[inside] >= tree.lo[owner[inside]] - 1e-12)
+    hw = 0.5 * (p.upper - p.lower)
+    for r in range(0, p.n_regions, max(1, p.n_regions // 6)):
+        a, e = p.offsets[r], p.offsets[r + 1]
+        for d in range(0, len(tree.directions), 5):
+            res = linprog(-tree.directions[d], A_ub=p.A[a:e], b_ub=p.b[a:e] + p.tol,
+                          bounds=list(zip(p.lower - hw * p.tol, p.upper + hw * p.tol,
+                                          strict=True)), method="highs")
+            assert res.status == 0
+            assert -res.fun <= tree.hi[r, d] + 1e-9 <= -res.fun + 1e-6 * (1 + abs(res.fun))
+    law = FastLaw(p, tree_options={"n_normals": 16})
+    for X in (states(p, 3000), facet_points(p), facet_points(p, push=0.5 * LOCATE_EPS)):
+        np.testing.assert_array_equal(law.locate_batch(X), p.locate(X))
