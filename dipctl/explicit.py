@@ -289,9 +289,9 @@ class ExplicitLaw:
     def fast(self) -> FastLaw:
         """The precomputed point location for u0 (see :mod:`dipctl.fastlaw`; thread-safe).
 
-        Its search tree and row order (large partitions: ~3 ms a region to make, 5 s for
+        Its search tree and row order (large partitions: ~2 ms a region to make, 2.8 s for
         the 1,627 of both-constraints-case1) are kept beside the cache entry the first time
-        and read back from there afterwards (:func:`dipctl.fastlaw.load_tree`: 0.25 s)."""
+        and read back from there afterwards (:func:`dipctl.fastlaw.load_tree`: 0.28 s)."""
         b = self.build
         entry = b.path if b is not None and b.stored and b.path.exists() else None
         loaded = entry is not None and fastlaw.load_tree(self.partition, entry)

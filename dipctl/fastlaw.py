@@ -92,7 +92,7 @@ _FEW = 24
 
 def partition_tree(partition, **options) -> _regions.HyperplaneTree:
     """The :class:`~dipctl.regions.HyperplaneTree` of a partition, built on first use and kept
-    in the partition's own cache (building costs ~1 s per 1000 regions; the tree depends on
+    in the partition's own cache (building costs ~1.5-2 s per 1000 regions; the tree depends on
     nothing but the partition). ``options`` (keyword arguments of
     :meth:`HyperplaneTree.build`) give a fresh tree, not cached."""
     p = partition
@@ -130,7 +130,7 @@ def load_tree(partition, entry_path) -> bool:
     (:func:`store_tree`), if there is one that passes its checks
     (:meth:`~dipctl.regions.HyperplaneTree.from_arrays`), with the row order of every region
     (:func:`row_orders`, checked by :func:`_checked_row_order`): :func:`partition_tree` then
-    returns it instead of building it (~3-6 ms a region), and packing skips the rows'
+    returns it instead of building it (~1.5 ms a region), and packing skips the rows'
     ranking (~0.3 ms a region). Returns whether it did."""
     p = partition
     store = getattr(p, "_cache", None)
