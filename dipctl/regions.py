@@ -787,7 +787,8 @@ def _lp_bounds_all(Ar, br, DD, xbound, stats):
     """Certified upper bounds of d · x over {Ar x <= br} (in the box) for every row d of
     ``DD`` (q, n): (q,). As :func:`_lp_bound` for each, but the q LPs share one daqp workspace,
     each starting from the active set the last one ended with (the rows are the same, only the
-    cost changes: ~3x fewer iterations), their dual bounds are formed at once, and the
+    cost changes: ~60 µs an LP with its bound, against ~125 µs from scratch on
+    both-constraints-case1's sliver regions), their dual bounds are formed at once, and the
     multipliers are refitted on the active rows (NNLS) only where daqp's leave the bound more
     than _TIGHT above the LP's maximum."""
     import daqp
