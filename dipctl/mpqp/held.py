@@ -61,9 +61,9 @@ def _index(fin, train, eps, compiled=False, previous=None, check=None):
     passed the outer bound, 1.18 million of them on the way to 99.99 %, to learn its region.
     The index finds the region of 99.7 % of them in ~3.6 µs each: the same answers (a
     region's own rows decide), 30 s of CPU less."""
+    # (views of fin's buffers, only read: the index's own arrays are the reordered copies below)
     A, b, offs = fin.stacked()
-    bb = fin.bboxes()
-    A, b, offs, bb = A.copy(), b.copy(), offs.copy(), np.ascontiguousarray(bb)
+    bb = np.ascontiguousarray(fin.bboxes())
     train = np.ascontiguousarray(train)
     compiled = bool(compiled and len(offs) - 1 >= _COMPILED_MIN)
     perm = None
