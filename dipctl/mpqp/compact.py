@@ -25,6 +25,7 @@ import numpy as np
 
 from dipctl.mpqp import critical_region
 from dipctl.mpqp.cleanup import _BOX_ROWS, _ONES
+from dipctl.mpqp.finalise import _original_units
 from dipctl.mpqp.licq import _licq_factor
 from dipctl.mpqp.normalise import _normalise
 from dipctl.regions import mirror_twins
@@ -200,10 +201,9 @@ class _Rows:
         R, rr, status = critical_region._region_rows(nrm, act, Kinv)
         if status == "empty":
             return np.zeros((0, n)), np.zeros(0)
-        # (the arithmetic of _Finalised.partition: scaled rows back to the original units)
-        Rn, rn = np.concatenate([R, _BOX_ROWS[n]]), np.concatenate([rr, _ONES[2 * n]])
-        A = Rn / nrm.halfwidth[None, :]
-        return A, rn + A @ nrm.centre
+        # (as _Finalised.partition writes them: back to the original units)
+        return _original_units(np.concatenate([R, _BOX_ROWS[n]]),
+                               np.concatenate([rr, _ONES[2 * n]]), nrm.centre, nrm.halfwidth)
 
     def pick(self, r, mine, km):
         """Positions (uint16) of region r's rows among its candidates, or None when one of them

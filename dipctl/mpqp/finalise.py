@@ -6,6 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 
+def _original_units(R, r, centre, halfwidth):
+    """Rows ``R θ̃ ≤ r`` (k, n), (k,) in the scaled box as ``A θ ≤ b`` in the original units,
+    with θ̃ = (θ - centre) / halfwidth (the slack is unchanged). Row by row the same bits
+    whether the rows come stacked or a region at a time (:mod:`dipctl.mpqp.compact` relies
+    on it, and checks it)."""
+    A = R / halfwidth[None, :]
+    return A, r + A @ centre
+
+
 class _Finalised:
     """Kept regions after clean-up, accumulated in discovery order (scaled coordinates).
 
@@ -86,9 +95,7 @@ class _Finalised:
         nr = len(self.r)
         ctr, hw = nrm.centre, nrm.halfwidth
         Rs, rs, offs = self.stacked()
-        # Back to original units: R θ̃ ≤ r with θ̃ = (θ - ctr)/hw; the slack is unchanged.
-        A = Rs / hw[None, :]
-        b = rs + A @ ctr
+        A, b = _original_units(Rs, rs, ctr, hw)
         m_orig = G.shape[0]
         active = np.zeros((nr, m_orig), dtype=bool)
         for k, act in enumerate(self.acts):
