@@ -108,7 +108,7 @@ def partition_tree(partition, **options) -> _regions.HyperplaneTree:
 
 #: Version of what :func:`partition_tree` builds from a partition: part of the name a stored
 #: tree is kept under (:func:`tree_source`). Bump when the tree's build changes.
-TREE_VERSION = "4"
+TREE_VERSION = "5"
 
 
 def tree_source(partition) -> str:

@@ -772,7 +772,7 @@ def _certified_intervals(As, bs, offsets, centres, D, xbound, expand):
                 full[act] = lam_a
                 bnd[q] = min(bnd[q], _dual_bound(Ar, bx, DD[q], full, xbound))
             if not bnd[q] <= vmax[q] + expand * 10 + _LOOSE:
-                bnd[q] = min(bnd[q], _lp_bound(Ar, bx, DD[q], xbound, stats))
+                bnd[q] = min(bnd[q], _lp_bounds_all(Ar, bx, DD[q : q + 1], xbound, stats)[0])
         bound[i] = np.minimum(bnd, box_bound)
     return bound[:, :m], -bound[:, m:], stats
 
@@ -785,7 +785,8 @@ _TIGHT = 1e-9
 
 def _lp_bounds_all(Ar, br, DD, xbound, stats):
     """Certified upper bounds of d · x over {Ar x <= br} (in the box) for every row d of
-    ``DD`` (q, n): (q,). As :func:`_lp_bound` for each, but the q LPs share one daqp workspace,
+    ``DD`` (q, n): (q,), the box's bound where daqp does not solve. Each bound is weak LP
+    duality with daqp's multipliers at the LP's optimum. The q LPs share one daqp workspace,
     each starting from the active set the last one ended with (the rows are the same, only the
     cost changes: ~60 µs an LP with its bound, against ~125 µs from scratch on
     both-constraints-case1's sliver regions), their dual bounds are formed at once, and the
@@ -808,7 +809,7 @@ def _lp_bounds_all(Ar, br, DD, xbound, stats):
         else:
             model.update(f=-DD[i])
         x, _, flag, info = model.solve()
-        if flag != 1:  # (from scratch, as _lp_bound)
+        if flag != 1:  # (from scratch)
             x, _, flag, info = daqp.solve(np.zeros((n, n)), -DD[i], Ar, br, low, sense,
                                           eps_prox=1e-2)
         if flag == 1:
@@ -826,29 +827,6 @@ def _lp_bounds_all(Ar, br, DD, xbound, stats):
             full[act] = lam_a
             bnd[i] = min(bnd[i], _dual_bound(Ar, br, DD[i], full, xbound))
     return np.where(solved, np.minimum(bnd, box), box)
-
-
-def _lp_bound(Ar, br, d, xbound, stats):
-    """Certified upper bound of d · x over {Ar x <= br} (in the box) from an LP's multipliers."""
-    import daqp
-    from scipy.optimize import nnls
-
-    stats["lps"] += 1
-    k, n = Ar.shape
-    x, _, flag, info = daqp.solve(np.zeros((n, n)), -d, Ar, br, np.full(k, -1e30),
-                                  np.zeros(k, dtype=np.int32), eps_prox=1e-2)
-    box = float(np.abs(d).sum() * xbound)
-    if flag != 1:
-        return box
-    bnd = _dual_bound(Ar, br, d, info["lam"], xbound)
-    # daqp's multipliers can be loose on thin slabs: the rows active at its point, by NNLS.
-    act = np.flatnonzero(br - Ar @ x <= 1e-7)
-    if len(act):
-        lam_a, _ = nnls(Ar[act].T, d)
-        full = np.zeros(k)
-        full[act] = lam_a
-        bnd = min(bnd, _dual_bound(Ar, br, d, full, xbound))
-    return min(bnd, box)
 
 
 def _build_interval_tree(lo, hi, leaf_size, max_depth, max_items):
