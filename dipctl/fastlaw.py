@@ -116,13 +116,19 @@ def tree_source(partition) -> str:
     version and a SHA-256 of the arrays their builds read (rows, offsets, box, centres,
     bounding boxes, tolerance)."""
     p = partition
+    memo = getattr(p, "_cache", None)
+    if memo is not None and "tree_source" in memo:
+        return memo["tree_source"]  # (load_tree, then store_tree, ask for it)
     h = hashlib.sha256(f"hyperplane-tree {TREE_VERSION}".encode())
     for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, p.bbox,
               [float(p.tol)]):
         a = np.ascontiguousarray(x, dtype=np.int64 if x is p.offsets else np.float64)
         h.update(str(a.shape).encode())
         h.update(memoryview(a).cast("B"))
-    return f"{TREE_VERSION}:{h.hexdigest()}"
+    source = f"{TREE_VERSION}:{h.hexdigest()}"
+    if memo is not None:
+        memo["tree_source"] = source
+    return source
 
 
 def load_tree(partition, entry_path) -> bool:
@@ -133,8 +139,8 @@ def load_tree(partition, entry_path) -> bool:
     returns it instead of building it (~1.5 ms a region), and packing skips the rows'
     ranking (~0.3 ms a region). Returns whether it did."""
     p = partition
-    store = getattr(p, "_cache", None)
-    if store is None or "hyperplane_tree" in store:
+    memo = getattr(p, "_cache", None)
+    if memo is None or "hyperplane_tree" in memo:
         return False
     arrays = cache.load_derived(entry_path, "tree", tree_source(p))
     if arrays is None:
@@ -145,8 +151,8 @@ def load_tree(partition, entry_path) -> bool:
         rows = _checked_row_order(p, arrays.get("row_order"))
     except ValueError:
         return False  # (not used; the next store replaces it)
-    store["hyperplane_tree"] = tree
-    store["fastlaw_row_order"] = rows
+    memo["hyperplane_tree"] = tree
+    memo["fastlaw_row_order"] = rows
     return True
 
 
@@ -169,13 +175,21 @@ def _face_rows(p):
     (``a_j > 0`` and ``bt >= a_j * upper_j``, or ``a_j < 0`` and ``bt >= a_j * lower_j``,
     ``bt = b + 1e-12``) holds in IEEE arithmetic (``a_j * x_j <= a_j * upper_j``, and the
     other terms of its product are exact zeros): the box faces, about half of the study's rows.
+    Kept in the partition's cache (a stored row order's check and the packing both ask for it:
+    0.2 s at 16,657 regions).
     """
+    memo = getattr(p, "_cache", None)
+    if memo is not None and "fastlaw_face_rows" in memo:
+        return memo["fastlaw_face_rows"]
     A, bt = p.A, p.b + _TIE
     nnz = (A != 0).sum(axis=1)
     j = np.argmax(A != 0, axis=1)
     aj = A[np.arange(len(A)), j]
     lower, upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
-    return (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j])) | ((aj < 0) & (bt >= aj * lower[j])))
+    face = (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j])) | ((aj < 0) & (bt >= aj * lower[j])))
+    if memo is not None:
+        memo["fastlaw_face_rows"] = face
+    return face
 
 
 def _row_order(p, r, face, samples=_ORDER_SAMPLES):
