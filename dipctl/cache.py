@@ -398,7 +398,7 @@ def export_entry(entry: CacheEntry, path) -> Path:
     cache file when named ``<key>.h5``. Written to a temporary name and renamed, so ``path``
     is either left as it was or complete. Returns ``path``."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    tmp = _tmp_beside(path)
     try:
         _write(tmp, entry.key, entry.arrays, entry.problem, entry.provenance, compact=False)
         os.replace(tmp, path)
@@ -644,8 +644,15 @@ def _call_build(build):
     return arrays, problem, provenance
 
 
+def _tmp_beside(path: Path) -> Path:
+    """The temporary name a file is written under before it is renamed onto ``path``:
+    ``<name>.tmp-<pid>-<random>`` in the same folder (the names :data:`_TMP_RE` knows, so that
+    :func:`clear` removes those of a process that died)."""
+    return path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+
+
 def _build_and_install(cache_dir: Path, key: str, final: Path, build, check=None) -> CacheEntry:
-    tmp = cache_dir / f"{key}.h5.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp = _tmp_beside(final)
     try:
         arrays, problem, provenance = _call_build(build)
         _write(tmp, key, arrays, problem, provenance)
@@ -715,7 +722,7 @@ def store_derived(entry_path, name: str, source: str, arrays: dict) -> bool:
     one). Written to a temporary name and renamed, as an entry is. Returns False, storing
     nothing, when the folder cannot be written."""
     path = derived_path(entry_path, name)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    tmp = _tmp_beside(path)
     data = _storable(arrays, name)
     try:
         with _open_h5(tmp, "w") as f:
