@@ -151,6 +151,12 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
         # harmless). A row it calls redundant may be a shallow facet, so each of those is
         # proved redundant (by a nearly parallel row, else by an LP over the rows minrep keeps
         # and the certified facets, a superset of the polytope), or kept.
+        # Rows proved redundant by one nearly parallel certified facet and the bounding box
+        # go first: minrep's cost grows with its rows (one least-distance solve per row).
+        und = np.flatnonzero(undecided)
+        pre = _pair_redundant(Rn[und], rn[und], Rn[facet], rn[facet], bb_c, bb_h)
+        alive[und[pre]] = False
+        undecided[und[pre]] = False
         sub = np.flatnonzero(alive)
         red = daqp.minrep(np.ascontiguousarray(Rn[sub]), rn[sub])
         undecided[sub[red == 0]] = False
@@ -179,7 +185,7 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
     return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), checked
 
 
-def _pair_redundant(A, a, B, b, bb_c, bb_h):
+def _pair_redundant(A, a, B, b, bb_c, bb_h, min_cos=_PAIR_COS):
     """Rows of ``A θ̃ ≤ a`` (k, n) proved redundant, (k,) bool, each by one row of ``B θ̃ ≤ b``
     (p, n) and the bounding box (centre ``bb_c``, half-widths ``bb_h``), with no LP.
 
@@ -190,7 +196,7 @@ def _pair_redundant(A, a, B, b, bb_c, bb_h):
     step's cart bound beside this step's) are tried: on both-constraints-case1 they hold 94 %
     of the proofs that all pairs give, and those prove about half of the redundant rows."""
     cos = A @ B.T  # (k, p); unit rows
-    I, J = np.nonzero(cos > _PAIR_COS)
+    I, J = np.nonzero(cos > min_cos)
     y = cos[I, J]
     D = A[I] - y[:, None] * B[J]  # (pairs, n)
     bound = (A @ bb_c - a + _REDUNDANCY_SLOP)[I] + y * (b - B @ bb_c)[J] + np.abs(D) @ bb_h
