@@ -31,3 +31,17 @@ def test_no_private_solver_modules():
             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
             if pattern.search(line)]
     assert hits == []
+
+
+def test_chebyshev_radius_falls_back_to_highs_when_daqp_does_not_finish(monkeypatch):
+    # ~1 % of the Chebyshev LPs of both-constraints-case1 end with daqp's flag != 1; the
+    # radius then comes from HiGHS, and is -inf (undecided: never kept) if HiGHS fails too.
+    from dipctl.mpqp import lp
+
+    R, r = np.array([[1.0, 0.0]]), np.array([0.5])
+    monkeypatch.setattr(lp.daqp, "solve", lambda *a, **k: (np.zeros(3), 0.0, -1, {}))
+    x, rad = lp._region_radius(R, r, 2, lp._Counter())
+    np.testing.assert_allclose(rad, 0.75, atol=1e-9)
+    np.testing.assert_allclose(x[0], -0.25, atol=1e-9)  # (x[1] is any of [-0.25, 0.25])
+    monkeypatch.setattr(lp, "_highs_max_last", lambda Ar, br: None)
+    assert lp._region_radius(R, r, 2, lp._Counter())[1] == -np.inf

@@ -38,7 +38,8 @@ _COST_LAST = {nv: np.concatenate([np.zeros(nv - 1), [-1.0]]) for nv in range(1, 
 def _max_last(Ar, br, counter):
     """argmax of the last variable s.t. Ar y ≤ br (feasible and bounded by construction).
 
-    daqp's proximal-point LP mode (about 50 µs here); HiGHS if daqp does not finish.
+    daqp's proximal-point LP mode (about 50 µs here); HiGHS if daqp does not finish (a radius
+    of -inf if HiGHS does not report an optimum either).
     """
     counter.lps += 1
     k, nv = Ar.shape
@@ -48,12 +49,11 @@ def _max_last(Ar, br, counter):
         _ZEROS2[nv], f, Ar, br, low, sense, eps_prox=1e-2, primal_tol=_DAQP_PRIMAL_TOL
     )
     if flag != 1:
-        from scipy.optimize import linprog
-
-        res = linprog(
-            f, A_ub=Ar, b_ub=br, bounds=[(None, None)] * nv, method="highs", options=_HIGHS_OPTIONS
-        )
-        y = res.x if res.status == 0 else np.concatenate([np.zeros(nv - 1), [-np.inf]])
+        # (~1 % of the Chebyshev LPs of both-constraints-case1; highspy's own API costs ~1 ms
+        # a solve, scipy's linprog ~3.3 ms)
+        y = _highs_max_last(Ar, br)
+        if y is None:
+            y = np.concatenate([np.zeros(nv - 1), [-np.inf]])
     return y
 
 
