@@ -309,3 +309,75 @@ def _row_order(T, bb, A, b, offs, picks, cap, perm):
             if not used[j]:
                 perm[pos] = a + j
                 pos += 1
+
+
+@numba.njit(cache=True)
+def _thin_at(R, r, p, tol, floor):
+    """Whether the Chebyshev radius ρ* of {R θ̃ ≤ r} ∩ [-1, 1]ⁿ (unit rows: R (k, n), r (k,))
+    is proved to lie in [``floor``, ``tol``) with no LP, from a point ``p`` (n,) near the set
+    (see :func:`dipctl.mpqp.candidate._thin_without_lp`).
+
+    - From below: ρ* ≥ the smallest slack at p, of the rows and of the box (the ball about p
+      of that radius, negative if p is outside, is feasible in the radius LP).
+    - From above, by weak duality with two rows i, j (the box's faces among them): summing
+      R_i x + ρ ≤ r_i and R_j x + ρ ≤ r_j and bounding (R_i + R_j)·x by s (1 - ρ), with
+      s = ‖R_i + R_j‖₁ and |x| ≤ 1 - ρ, gives ρ ≤ (r_i + r_j + s) / (2 + s): below tol only for
+      two nearly opposite rows close together, the two faces of a sliver.
+
+    Only the pairs of rows whose slack at p is below (2 + S) tol - (1 + S) floor, S = 2√n,
+    are tried, and that is as complete as all pairs: for a pair whose bound is below tol,
+    r_i + r_j + s < tol (2 + s), with s ≤ S (unit rows), while r_i + r_j ≥ slack_i + slack_j -
+    s (1 - floor) (as |p| ≤ 1 - floor once the first test passed) and each slack is at least
+    ``floor``. A pair's bound must be below tol by 1e-9 (the LP's own feasibility tolerance is
+    1e-12): a set this proves thin, the LP would have found thin too."""
+    k, n = R.shape
+    lower = np.inf
+    for t in range(n):
+        lower = min(lower, 1.0 - abs(p[t]))
+    slack = np.empty(k)
+    for i in range(k):
+        s = 0.0
+        for t in range(n):
+            s += R[i, t] * p[t]
+        slack[i] = r[i] - s
+        lower = min(lower, slack[i])
+    if not lower >= floor:  # (NaN too)
+        return False
+    smax = 2.0 * math.sqrt(n)
+    cut = (2.0 + smax) * tol - (1.0 + smax) * floor
+    # The rows near p, the box's faces as rows k + t (θ̃_t ≤ 1) and k + n + t (-θ̃_t ≤ 1).
+    near = np.empty(k + 2 * n, np.int64)
+    q = 0
+    for i in range(k):
+        if slack[i] < cut:
+            near[q] = i
+            q += 1
+    for t in range(n):
+        if 1.0 - p[t] < cut:
+            near[q] = k + t
+            q += 1
+        if 1.0 + p[t] < cut:
+            near[q] = k + n + t
+            q += 1
+    top = tol - 1e-9
+    for a in range(q):
+        i = near[a]
+        for c in range(a + 1, q):
+            j = near[c]
+            if j >= k:  # (two box faces: ρ ≤ 1, no use)
+                if i >= k:
+                    continue
+                t = (j - k) % n
+                sign = 1.0 if j < k + n else -1.0
+                s = 0.0
+                for u in range(n):
+                    s += abs(R[i, u] + (sign if u == t else 0.0))
+                rb = r[i] + 1.0
+            else:
+                s = 0.0
+                for u in range(n):
+                    s += abs(R[i, u] + R[j, u])
+                rb = r[i] + r[j]
+            if rb + s < top * (2.0 + s):
+                return True
+    return False
