@@ -36,8 +36,10 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
        θ̃_j ≤ 1 is redundant iff max θ̃_j over the polytope is below 1 (the polytope is
        convex, so if leaving the face out let θ̃_j exceed 1, the polytope itself would reach
        θ̃_j = 1); likewise for -1 and for several faces at once.
-    5. daqp's ``minrep`` (one least-distance solve per row, in C) over the rows left: a row
-       whose plane it finds meeting the polytope is kept with no LP.
+    5. Rows proved redundant by one nearly parallel certified facet and the bounding box
+       (:func:`_pair_redundant`) leave; then daqp's ``minrep`` (one least-distance solve per
+       row, in C) over the rows left: a row whose plane it finds meeting the polytope is kept
+       with no LP.
     6. Each row minrep calls redundant (its tolerances are loose: it can be a shallow facet)
        is dropped only when proved redundant: by one nearly parallel kept row and the bounding
        box (:func:`_pair_redundant`, vectorised), or by an LP: max R_i θ̃ over the rows minrep
