@@ -187,7 +187,7 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
     return Rm, rm, src[alive], cc, rad, np.clip(bbox, -1.0, 1.0), checked
 
 
-def _pair_redundant(A, a, B, b, bb_c, bb_h, min_cos=_PAIR_COS):
+def _pair_redundant(A, a, B, b, bb_c, bb_h):
     """Rows of ``A θ̃ ≤ a`` (k, n) proved redundant, (k,) bool, each by one row of ``B θ̃ ≤ b``
     (p, n) and the bounding box (centre ``bb_c``, half-widths ``bb_h``), with no LP.
 
@@ -198,7 +198,7 @@ def _pair_redundant(A, a, B, b, bb_c, bb_h, min_cos=_PAIR_COS):
     step's cart bound beside this step's) are tried: on both-constraints-case1 they hold 94 %
     of the proofs that all pairs give, and those prove about half of the redundant rows."""
     cos = A @ B.T  # (k, p); unit rows
-    I, J = np.nonzero(cos > min_cos)
+    I, J = np.nonzero(cos > _PAIR_COS)
     y = cos[I, J]
     D = A[I] - y[:, None] * B[J]  # (pairs, n)
     bound = (A @ bb_c - a + _REDUNDANCY_SLOP)[I] + y * (b - B @ bb_c)[J] + np.abs(D) @ bb_h
