@@ -429,11 +429,14 @@ def test_interrupt_with_json_leaves_one_document_and_no_worker_tracebacks(tmp_pa
     import sys
     import time
 
-    path = tmp_path / "cb.yaml"  # ~800 regions: the build starts its worker pool
-    path.write_text("name: cb\nmpc:\n  cart_bounds: [-0.5, 0.5]\n  cart_bound_steps: 20\n")
+    # The shipped both-constraints-case1: its walk starts the worker pool within about a
+    # second and runs ~8 s more, so the signal lands in the middle of it. (The 20-step cart
+    # bound of 831 regions, used before, ends ~1.4 s after its workers start: a slow start
+    # could leave the signal only the interpreter's exit to land in, with exit code 0.)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    proc = subprocess.Popen([sys.executable, "-m", "dipctl", "build-regions", str(path),
-                             "--cache-dir", str(tmp_path / "cache"), "--json"],
+    proc = subprocess.Popen([sys.executable, "-m", "dipctl", "build-regions",
+                             "both-constraints-case1", "--cache-dir", str(tmp_path / "cache"),
+                             "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env, start_new_session=True)
     children = f"/proc/{proc.pid}/task/{proc.pid}/children"
@@ -470,7 +473,8 @@ def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):
     import sys
     import time
 
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    # (PYTHONFAULTHANDLER: should it not end, SIGABRT makes it print every thread's stack)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "PYTHONFAULTHANDLER": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "dipctl", "sweep", "--samples", "100000",
                              "--controllers", "lqr", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -480,7 +484,12 @@ def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):
         pytest.skip("the sweep finished before the signal")
     sent = time.monotonic()
     os.killpg(proc.pid, signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    try:
+        out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGABRT)
+        out, err = proc.communicate(timeout=30)
+        pytest.fail(f"the sweep did not end within 30 s of SIGINT; its stacks:\n{err[-4000:]}")
     assert time.monotonic() - sent < 2.0
     assert proc.returncode == 1, err
     assert strict_json(out)["error"] == {"code": 1, "message": "interrupted"}
