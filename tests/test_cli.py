@@ -489,7 +489,7 @@ def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGABRT)
         out, err = proc.communicate(timeout=30)
-        pytest.fail(f"the sweep did not end within 30 s of SIGINT; its stacks:\n{err[-4000:]}")
+        pytest.fail(f"the sweep did not end within 30 s of SIGINT; its stacks:\n{err[:6000]}")
     assert time.monotonic() - sent < 2.0
     assert proc.returncode == 1, err
     assert strict_json(out)["error"] == {"code": 1, "message": "interrupted"}
