@@ -20,6 +20,7 @@ from dipctl.mpqp.candidate import (
     _neighbours,
 )
 from dipctl.mpqp.cleanup import _minimal_rows
+from dipctl.mpqp.critical_region import _NUMPY_FIRST, _start_kernels
 from dipctl.mpqp.law import _affine_law
 from dipctl.mpqp.lp import _Counter
 from dipctl.mpqp.partition import BuildLimitError
@@ -119,6 +120,12 @@ def _explore(nrm, tol, counter, limits, t0, seeds, state, fin, pool):
 
     mirror = state.get("mirror")
     while frontier:
+        if state["candidates"] + len(frontier) > _NUMPY_FIRST:
+            # (the build's count, not this process's: started here, before the workers fork,
+            # they inherit the kernels; each worker counting its own candidates ran its first
+            # 5,000 through numpy and the radius LP, ~1 s of each worker's CPU on
+            # both-constraints-case1)
+            _start_kernels()
         nxt = set()  # the candidates of the next round
         for mask, status, region, lps, qps in pool.map(_task, frontier,
                                                         lambda nxt=nxt: check_limits(len(nxt))):
