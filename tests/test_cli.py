@@ -421,6 +421,16 @@ def test_export_c_prints_a_compile_line_that_works(tmp_path, monkeypatch):
     assert len(out) == 2 and int(out[0]) >= 0 and abs(float(out[1])) < 12
 
 
+def _ctrl_c_default():
+    """In the Ctrl-C tests' subprocesses, before exec: SIGINT back to its default. An ignored
+    signal stays ignored across exec, and Python leaves an ignored SIGINT ignored, so a test
+    run started in the background of a non-interactive shell (``make test &``: the shell
+    ignores SIGINT in it) would send a signal nobody hears."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_interrupt_with_json_leaves_one_document_and_no_worker_tracebacks(tmp_path):
     """Ctrl-C reaches the whole process group: only the main process reports it."""
     import os
@@ -438,7 +448,7 @@ def test_interrupt_with_json_leaves_one_document_and_no_worker_tracebacks(tmp_pa
                              "both-constraints-case1", "--cache-dir", str(tmp_path / "cache"),
                              "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, start_new_session=True)
+                            env=env, start_new_session=True, preexec_fn=_ctrl_c_default)
     children = f"/proc/{proc.pid}/task/{proc.pid}/children"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
@@ -478,7 +488,8 @@ def test_sigint_during_a_long_sweep_ends_within_two_seconds(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "dipctl", "sweep", "--samples", "100000",
                              "--controllers", "lqr", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, start_new_session=True, cwd=tmp_path)
+                            env=env, start_new_session=True, cwd=tmp_path,
+                            preexec_fn=_ctrl_c_default)
     time.sleep(5)  # imports, set-up, then well inside the 100,000 trajectories
     if proc.poll() is not None:
         pytest.skip("the sweep finished before the signal")
