@@ -441,8 +441,8 @@ def test_interrupt_with_json_leaves_one_document_and_no_worker_tracebacks(tmp_pa
 
     # The shipped both-constraints-case1: its walk starts the worker pool within about a
     # second and runs ~8 s more, so the signal lands in the middle of it. (The 20-step cart
-    # bound of 831 regions, used before, ends ~1.4 s after its workers start: a slow start
-    # could leave the signal only the interpreter's exit to land in, with exit code 0.)
+    # bound of 831 regions, used before, ends ~1.4 s after its workers start, little more
+    # than the 0.5 s this test waits.)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.Popen([sys.executable, "-m", "dipctl", "build-regions",
                              "both-constraints-case1", "--cache-dir", str(tmp_path / "cache"),
