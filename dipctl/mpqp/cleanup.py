@@ -164,7 +164,10 @@ def _minimal_rows(R, r, n, counter, rays, ball, exits=True):
         undecided[sub[red == 0]] = False
         ref = alive & ~undecided
         alive[undecided] = False
-        undecided[undecided] = ~_pair_redundant(Rn[undecided], rn[undecided], Rn[ref], rn[ref],
+        # (each of these failed the pair test against every certified facet above: only the
+        # rows minrep kept besides can prove them now)
+        new = ref & ~facet
+        undecided[undecided] = ~_pair_redundant(Rn[undecided], rn[undecided], Rn[new], rn[new],
                                                 bb_c, bb_h)
         # (one LP workspace for all of them: its rows are the same, and each solve starts
         # from the last one's active set: ~45 µs an LP instead of ~160 µs)
