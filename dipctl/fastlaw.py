@@ -96,14 +96,23 @@ def partition_tree(partition, **options) -> _regions.HyperplaneTree:
     nothing but the partition). ``options`` (keyword arguments of
     :meth:`HyperplaneTree.build`) give a fresh tree, not cached."""
     p = partition
+
+    def build():
+        return _regions.HyperplaneTree.build(p.A, p.b, p.offsets, p.lower, p.upper,
+                                             p.chebyshev_centre, p.tol, **options)
+
+    return build() if options else _memoised(p, "hyperplane_tree", build)
+
+
+def _memoised(p, key, make):
+    """``make()``, kept in the partition's own cache under ``key`` (made anew each time for an
+    object without one)."""
     memo = getattr(p, "_cache", None)
-    if not options and memo is not None and "hyperplane_tree" in memo:
-        return memo["hyperplane_tree"]
-    tree = _regions.HyperplaneTree.build(p.A, p.b, p.offsets, p.lower, p.upper,
-                                         p.chebyshev_centre, p.tol, **options)
-    if not options and memo is not None:
-        memo["hyperplane_tree"] = tree
-    return tree
+    if memo is None:
+        return make()
+    if key not in memo:
+        memo[key] = make()
+    return memo[key]
 
 
 #: Version of what :func:`partition_tree` builds from a partition: part of the name a stored
@@ -116,19 +125,17 @@ def tree_source(partition) -> str:
     version and a SHA-256 of the arrays their builds read (rows, offsets, box, centres,
     bounding boxes, tolerance)."""
     p = partition
-    memo = getattr(p, "_cache", None)
-    if memo is not None and "tree_source" in memo:
-        return memo["tree_source"]  # (load_tree, then store_tree, ask for it)
-    h = hashlib.sha256(f"hyperplane-tree {TREE_VERSION}".encode())
-    for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, p.bbox,
-              [float(p.tol)]):
-        a = np.ascontiguousarray(x, dtype=np.int64 if x is p.offsets else np.float64)
-        h.update(str(a.shape).encode())
-        h.update(memoryview(a).cast("B"))
-    source = f"{TREE_VERSION}:{h.hexdigest()}"
-    if memo is not None:
-        memo["tree_source"] = source
-    return source
+
+    def make():
+        h = hashlib.sha256(f"hyperplane-tree {TREE_VERSION}".encode())
+        for x in (p.A, p.b, p.offsets, p.lower, p.upper, p.chebyshev_centre, p.bbox,
+                  [float(p.tol)]):
+            a = np.ascontiguousarray(x, dtype=np.int64 if x is p.offsets else np.float64)
+            h.update(str(a.shape).encode())
+            h.update(memoryview(a).cast("B"))
+        return f"{TREE_VERSION}:{h.hexdigest()}"
+
+    return _memoised(p, "tree_source", make)  # (load_tree, then store_tree, ask for it)
 
 
 def load_tree(partition, entry_path) -> bool:
@@ -178,18 +185,16 @@ def _face_rows(p):
     Kept in the partition's cache (a stored row order's check and the packing both ask for it:
     0.2 s at 16,657 regions).
     """
-    memo = getattr(p, "_cache", None)
-    if memo is not None and "fastlaw_face_rows" in memo:
-        return memo["fastlaw_face_rows"]
-    A, bt = p.A, p.b + _TIE
-    nnz = (A != 0).sum(axis=1)
-    j = np.argmax(A != 0, axis=1)
-    aj = A[np.arange(len(A)), j]
-    lower, upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
-    face = (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j])) | ((aj < 0) & (bt >= aj * lower[j])))
-    if memo is not None:
-        memo["fastlaw_face_rows"] = face
-    return face
+    def make():
+        A, bt = p.A, p.b + _TIE
+        nnz = (A != 0).sum(axis=1)
+        j = np.argmax(A != 0, axis=1)
+        aj = A[np.arange(len(A)), j]
+        lower, upper = np.asarray(p.lower, float), np.asarray(p.upper, float)
+        return (nnz == 1) & (((aj > 0) & (bt >= aj * upper[j]))
+                             | ((aj < 0) & (bt >= aj * lower[j])))
+
+    return _memoised(p, "fastlaw_face_rows", make)
 
 
 def _row_order(p, r, face, samples=_ORDER_SAMPLES):
@@ -273,16 +278,14 @@ def row_orders(partition):
     indices into ``partition.A`` (region r's are positions ``offsets[r]:offsets[r + 1]``).
     Kept in the partition's cache (and stored with its tree: :func:`store_tree`)."""
     p = partition
-    memo = getattr(p, "_cache", None)
-    if memo is not None and "fastlaw_row_order" in memo:
-        return memo["fastlaw_row_order"]
-    face = _face_rows(p)
-    k = int(p.n_regions)
-    rows = (np.concatenate([_row_order(p, r, face)[0] for r in range(k)]) if k
-            else np.zeros(0, dtype=np.int64))
-    if memo is not None:
-        memo["fastlaw_row_order"] = rows
-    return rows
+
+    def make():
+        face = _face_rows(p)
+        k = int(p.n_regions)
+        return (np.concatenate([_row_order(p, r, face)[0] for r in range(k)]) if k
+                else np.zeros(0, dtype=np.int64))
+
+    return _memoised(p, "fastlaw_row_order", make)
 
 
 def _nonface_counts(p, face):
@@ -345,15 +348,13 @@ def _packed(p, max_sequential, tree_options):
     partition's cache unless the tree is a custom one (it holds no buffers: several
     FastLaws, in several threads, share it)."""
     use_tree = p.n_regions > max_sequential
-    memo = getattr(p, "_cache", None)
-    key = ("fastlaw_packed", use_tree)
-    if not tree_options and memo is not None and key in memo:
-        return memo[key], use_tree
-    tree = partition_tree(p, **(tree_options or {})) if use_tree else None
-    packed = _pack(p, tree)
-    if not tree_options and memo is not None:
-        memo[key] = packed
-    return packed, use_tree
+
+    def make():
+        return _pack(p, partition_tree(p, **(tree_options or {})) if use_tree else None)
+
+    if tree_options:
+        return make(), use_tree
+    return _memoised(p, ("fastlaw_packed", use_tree), make), use_tree
 
 
 # -- compiled search ---------------------------------------------------------------------------
