@@ -9,6 +9,7 @@ import pytest
 from scipy.optimize import linprog
 
 from dipctl.mpqp import candidate, critical_region, kernels, solve_mpqp
+from dipctl.mpqp.lp import _Counter
 from tests.cases import assert_same_partition
 from tests.test_mpqp import study_problem
 
@@ -77,8 +78,8 @@ def test_thin_at_proves_only_what_the_radius_lp_says(n):
 def test_the_least_distance_point_proves_slivers_and_declines_the_rest():
     rng = np.random.default_rng(11)
     n, tol = 6, 1e-3
-    counter = type("C", (), {"qps": 0, "lps": 0})()
-    critical_region._kernels(count=False) or critical_region._start_kernels()
+    counter = _Counter()
+    critical_region._start_kernels()
     verdicts = []
     for _ in range(200):
         width = rng.choice([rng.uniform(-3e-5, -2e-5), rng.uniform(1e-5, 1.5e-3),
