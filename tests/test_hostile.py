@@ -309,20 +309,31 @@ def test_random_cache_mutations_are_rejected_in_one_line_or_harmless(good_file, 
     for name, kind, seed in changes:
         group, key = (problem, name[8:]) if name.startswith("problem/") else (arrays, name)
         group[key] = MUTATIONS[kind](group[key], np.random.default_rng(seed))
-    path = tmp_path / good_file.name
-    tmp = tmp_path / "doctor.tmp"
+    back, path = _doctored(entry, arrays, problem, tmp_path / good_file.name)
+    if back is None:
+        return
+    # Passed: then the law is still the QP's at every centre (19 regions: all are sampled).
+    part = cache_check.load_partition(path)
+    assert part.n_regions == 19
+
+
+def _doctored(entry, arrays, problem, path):
+    """``arrays`` and ``problem`` written as ``entry``'s cache file at ``path`` (as the cache
+    writes one: a temporary name, then a rename), then read back and checked with every
+    warning an error: (the entry, path), or (None, path) when it was refused, which must be
+    in one line naming the file."""
+    tmp = path.with_name("doctor.tmp")
     cache._write(tmp, entry.key, arrays, problem, entry.provenance)
     os.replace(tmp, path)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         try:
-            cache_check.check_entry(cache.load_entry(path))
+            back = cache.load_entry(path)
+            cache_check.check_entry(back)
         except CacheCorrupt as exc:
             assert "\n" not in str(exc) and str(path) in str(exc)
-            return
-    # Passed: then the law is still the QP's at every centre (19 regions: all are sampled).
-    part = cache_check.load_partition(path)
-    assert part.n_regions == 19
+            return None, path
+    return back, path
 
 
 COMPACT_NAMES = ["rows_twin", "rows_pick", "rows_raw_A", "rows_raw_b", "rows_sha256",
@@ -344,17 +355,9 @@ def test_random_mutations_of_the_stored_row_sources_are_rejected_in_one_line_or_
     assert "rows_twin" in arrays
     for name, kind, seed in changes:
         arrays[name] = MUTATIONS[kind](arrays[name], np.random.default_rng(seed))
-    path = tmp_path / good_file.name
-    cache._write(tmp_path / "doctor.tmp", entry.key, arrays, entry.problem, entry.provenance)
-    os.replace(tmp_path / "doctor.tmp", path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        try:
-            back = cache.load_entry(path)
-            cache_check.check_entry(back)
-        except CacheCorrupt as exc:
-            assert "\n" not in str(exc) and str(path) in str(exc)
-            return
+    back, _ = _doctored(entry, arrays, entry.problem, tmp_path / good_file.name)
+    if back is None:
+        return
     for name in ("A", "b"):  # (passed: then these are the engine's rows, bit for bit)
         np.testing.assert_array_equal(back.arrays[name], entry.arrays[name])
 
